@@ -174,26 +174,38 @@ class SimCamera:
         self._open = False
 
     def read(self) -> Frame:
-        frame = self.background(self.room).astype(np.float32)
+        import cv2
+
+        frame = self.background(self.room).copy()
         person = self.scene.person_at(self._clock.now())
         if person is not None:
             self._draw_person(frame, person)
         if self._noise > 0:
-            frame += self._noise_field()
+            raised, lowered = self._noise_field()
+            cv2.add(frame, raised, dst=frame)  # saturating uint8 arithmetic: the clip is free
+            cv2.subtract(frame, lowered, dst=frame)
         self.frames += 1
-        return np.clip(frame, 0, 255).astype(np.uint8)
+        return frame
 
-    def _noise_field(self) -> np.ndarray:
-        """Sensor noise for one frame: a random window of one pre-drawn Gaussian field.
+    def _noise_field(self) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor noise for one frame: a random window of one pre-drawn Gaussian field, as
+        its positive and its negative part (uint8, one of them 0 at every pixel).
 
         Drawing fresh Gaussian noise for every pixel costs more than the rest of the frame;
         a shifted window of a larger field is as good for a detector and ten times cheaper.
+        Added and then subtracted with saturation, the two parts give exactly the rounded
+        ``clip(frame + noise, 0, 255)``, without a float copy of the frame.
         """
         if self._noise_bank is None:
             shape = (self.height + _NOISE_MARGIN, self.width + _NOISE_MARGIN, 3)
-            self._noise_bank = self._rng.standard_normal(shape, dtype=np.float32) * self._noise
+            field = np.rint(self._rng.standard_normal(shape, dtype=np.float32) * self._noise)
+            field = np.clip(field, -255, 255)
+            self._noise_bank = np.stack(
+                [np.maximum(field, 0).astype(np.uint8), np.maximum(-field, 0).astype(np.uint8)]
+            )
         dy, dx = self._rng.integers(0, _NOISE_MARGIN, size=2)
-        return self._noise_bank[dy : dy + self.height, dx : dx + self.width]
+        window = self._noise_bank[:, dy : dy + self.height, dx : dx + self.width]
+        return window[0], window[1]
 
     def background(self, room: Room) -> Frame:
         """The room's noiseless wall and floor (cached per room)."""
@@ -276,7 +288,8 @@ def _oval_mask(h: int, w: int) -> np.ndarray:
 
 
 def _blend(frame: np.ndarray, image: np.ndarray, alpha: np.ndarray, x0: int, y0: int) -> None:
-    """Alpha-blend ``image`` onto ``frame`` with its top-left at (x0, y0), clipped to the frame."""
+    """Alpha-blend ``image`` onto ``frame`` (uint8) with its top-left at (x0, y0), clipped to
+    the frame; the arithmetic is in float over the overlap only."""
     h, w = image.shape[:2]
     fx0, fy0 = max(0, x0), max(0, y0)
     fx1, fy1 = min(frame.shape[1], x0 + w), min(frame.shape[0], y0 + h)
@@ -285,7 +298,9 @@ def _blend(frame: np.ndarray, image: np.ndarray, alpha: np.ndarray, x0: int, y0:
     sub = image[fy0 - y0 : fy1 - y0, fx0 - x0 : fx1 - x0]
     a = alpha[fy0 - y0 : fy1 - y0, fx0 - x0 : fx1 - x0, None]
     region = frame[fy0:fy1, fx0:fx1]
-    region[:] = region * (1 - a) + sub * a
+    blended = region * (1 - a) + sub * a
+    np.clip(np.rint(blended), 0, 255, out=blended)
+    region[:] = blended.astype(np.uint8)
 
 
 # --------------------------------------------------------------------------------------------
