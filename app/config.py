@@ -219,6 +219,10 @@ class RobotConfig:
     command_timeout_s: float = field(default=1.0, metadata=_opt(_positive))
     #: Pulse the BRC pin (wired to the adapter's RTS) to wake a sleeping robot on open.
     brc_wake: bool = False
+    #: How the driver reads the sensors: "stream" (a checksummed frame every 15 ms, what a
+    #: real robot uses), "query" (one Query List per tick: virtual-clock simulation only) or
+    #: "auto" (query on a virtual clock, stream otherwise). See app.hardware.roomba.
+    sensing: str = field(default="auto", metadata=_opt(choices=("auto", "stream", "query")))
     sim: RobotSimConfig = field(default_factory=RobotSimConfig)
 
 

@@ -95,12 +95,20 @@ class Harness:
 
 
 def simulation_config(seed: int, *, people: int = 3) -> Any:
-    """The config ``affecta simulate --seed SEED`` runs with (defaults, everything simulated)."""
+    """The config ``affecta simulate --seed SEED`` runs with (defaults, everything simulated),
+    but with the sensors streamed as on a real robot (``robot.sensing = "stream"``): the
+    faults on the serial line (stalled, corrupt frames, junk) are faults of the stream, and
+    the campaign is there to prove the real robot's data path, not the simulator's shortcut."""
+    import dataclasses
+
     from app.commands.simulate import simulation_config as from_args
     from app.config import Config
 
     args = argparse.Namespace(room=None, seed=seed, people=people, minutes=None, strategy=None)
-    return from_args(Config(), args)
+    config = from_args(Config(), args)
+    return dataclasses.replace(
+        config, robot=dataclasses.replace(config.robot, sensing="stream")
+    )
 
 
 @contextlib.contextmanager

@@ -663,7 +663,11 @@ class Frame:
 
 @dataclass
 class ParserStats:
-    """What the parser saw: good frames, frames with a bad checksum, bytes skipped to resync."""
+    """What the parser saw: good frames, frames with a bad checksum, bytes skipped to resync.
+
+    For a :class:`QueryParser`, ``frames`` are answers and ``bad_checksums`` answers that
+    failed the range check (an answer has no checksum; that check stands in for it).
+    """
 
     frames: int = 0
     bad_checksums: int = 0
@@ -788,4 +792,128 @@ class StreamParser:
         stats.frames += len(items)
         stats.bad_checksums += bad
         stats.skipped_bytes += skipped
+        return items
+
+
+# --- query answers -------------------------------------------------------------------------
+
+#: The values the OI spec allows for single packets with a narrower range than their bytes.
+#: An answer to Query List carries no header, ids or checksum, so these are all a reader has
+#: to tell a real answer from bytes that are out of step (a lost byte, junk on the line).
+PACKET_RANGES: Mapping[int, tuple[int, int]] = MappingProxyType(
+    {
+        7: (0, 15),
+        8: (0, 1),
+        9: (0, 1),
+        10: (0, 1),
+        11: (0, 1),
+        12: (0, 1),
+        13: (0, 1),
+        14: (0, 31),
+        16: (0, 0),
+        21: (0, 5),
+        27: (0, 1023),
+        28: (0, 4095),
+        29: (0, 4095),
+        30: (0, 4095),
+        31: (0, 4095),
+        34: (0, 3),
+        35: (0, 3),
+        36: (0, 15),
+        37: (0, 1),
+        38: (0, 108),
+        39: (-500, 500),
+        40: (-32768, 32767),
+        41: (-500, 500),
+        42: (-500, 500),
+        45: (0, 63),
+        46: (0, 4095),
+        47: (0, 4095),
+        48: (0, 4095),
+        49: (0, 4095),
+        50: (0, 4095),
+        51: (0, 4095),
+        58: (0, 3),
+    }
+)
+
+
+class QueryParser:
+    """Cuts the answers to one Query List (opcode 149) out of bytes fed in arbitrary chunks.
+
+    The polled alternative to :class:`StreamParser`, with the same ``feed_values`` / ``stats``
+    / ``reset`` surface: the reader asks once per tick and gets the packets' values back to
+    back. Nothing on the wire marks where an answer starts, so an answer is only as good as
+    its alignment: every value is checked against :data:`PACKET_RANGES`, an answer that fails
+    counts as bad, and the buffer is dropped whole (the caller's next query starts clean).
+    Bytes left over after the answers the caller asked for are dropped the same way (see
+    :meth:`discard`). An answer byte-identical to the previous one comes back as the *same*
+    tuple, as the stream parser does, so a caller can skip re-decoding it.
+    """
+
+    def __init__(self, packet_ids: Sequence[int]) -> None:
+        ids = _stream_ids("packet_ids", packet_ids)
+        self.packet_ids = ids
+        self.query = query_list(ids)
+        self._struct = struct.Struct(">" + "".join(PACKETS[pid].fmt[1:] for pid in ids))
+        self.answer_size = self._struct.size
+        self._checks = tuple(
+            (i, *PACKET_RANGES[pid]) for i, pid in enumerate(ids) if pid in PACKET_RANGES
+        )
+        self._buffer = bytearray()
+        self._last: tuple[bytes, tuple[int, ...]] | None = None
+        self.stats = ParserStats()
+
+    def reset(self) -> None:
+        """Forget buffered bytes (after a reconnect or an unanswered query); stats are kept."""
+        self.discard()
+
+    def discard(self) -> int:
+        """Drop what is buffered (counted as skipped); how many bytes that was."""
+        dropped = len(self._buffer)
+        self.stats.skipped_bytes += dropped
+        self._buffer.clear()
+        return dropped
+
+    @property
+    def buffered(self) -> int:
+        """Bytes of an answer still coming in."""
+        return len(self._buffer)
+
+    def plausible(self, values: tuple[int, ...]) -> bool:
+        """Whether every value is within its packet's range."""
+        for i, low, high in self._checks:
+            value = values[i]
+            if value < low or value > high:
+                return False
+        return True
+
+    def feed_values(self, data: bytes, expected: int | None = None) -> list[tuple[int, ...]]:
+        """Add bytes; return the values of every complete, plausible answer, in order.
+
+        ``expected``: how many answers the caller is waiting for. Bytes beyond those are
+        nobody's answer (junk, or the robot's chatter) and are dropped, not read as one.
+        """
+        buf = self._buffer
+        buf += data
+        size = self.answer_size
+        items: list[tuple[int, ...]] = []
+        last = self._last
+        while len(buf) >= size:
+            if expected is not None and len(items) >= expected:
+                self.discard()
+                break
+            if last is not None and buf.startswith(last[0]):
+                values = last[1]
+            else:
+                values = self._struct.unpack_from(buf)
+                if not self.plausible(values):
+                    self.stats.bad_checksums += 1  # (the nearest thing an answer has)
+                    self.discard()
+                    break
+                last = (bytes(buf[:size]), values)
+            items.append(values)
+            del buf[:size]
+        self._last = last
+        self.stats.frames += len(items)
         return items

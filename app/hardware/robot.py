@@ -276,6 +276,14 @@ def build_robot(
         sim = SimHandles(sim_roomba, world, SimScene(), url, name)
     else:
         url = robot_cfg.port
+    sensing = robot_cfg.sensing
+    if sensing == "auto":
+        sensing = "query" if clock.is_virtual else "stream"
+    elif sensing == "query" and not clock.is_virtual:
+        raise ValueError(
+            "robot.sensing = 'query' reads the sensors once per tick, which only a simulation "
+            "on a virtual clock does; use 'stream' (or 'auto') on a real clock"
+        )
     base = Roomba(
         url,
         clock=clock,
@@ -284,6 +292,7 @@ def build_robot(
         stale_limit_s=robot_cfg.stale_limit_s,
         command_timeout_s=robot_cfg.command_timeout_s,
         brc_wake=robot_cfg.brc_wake,
+        sensing=sensing,
     )
     try:
         scene = sim.scene if sim is not None else None

@@ -20,6 +20,19 @@ bump does not stop the robot and there is no command timeout):
 
 The reader runs in a thread in real time; with a virtual clock the owner calls :meth:`poll`
 every tick instead, which makes the whole loop deterministic in simulation.
+
+How the sensors are read (``sensing``):
+
+* ``"stream"`` (the default, and what a real robot uses): the robot sends a checksummed
+  frame every 15 ms (Stream, opcode 148), and every frame is checked for hazards;
+* ``"query"`` (polled drivers only): each :meth:`poll` asks once (Query List, opcode 149)
+  for the same packets and checks the answer. The owner polls once per tick and nothing
+  acts between ticks, so a polled driver reacts at the same instant either way, without
+  the six or seven frames per 100 ms tick a stream makes the simulator build and the
+  driver parse. An answer has no checksum; its values are range-checked instead (see
+  :class:`~app.hardware.oi.QueryParser`), and a query left unanswered is asked again.
+  The safety stops are the same: a hazard in an answer stops the wheels; no answer for
+  ``stale_limit_s`` is a ``stale-stop``.
 """
 
 from __future__ import annotations
@@ -48,8 +61,16 @@ DEFAULT_STREAM_PACKETS: tuple[int, ...] = (
     45, 46, 47, 48, 49, 50, 51,
 )  # fmt: skip
 
+#: How a driver can read the sensors (see the module docstring).
+SENSING_MODES: tuple[str, ...] = ("stream", "query")
+
 #: Packets the safety logic cannot do without.
 REQUIRED_PACKETS: tuple[int, ...] = (7, 9, 10, 11, 12)
+
+#: A drive command the same as the one in force is written again only this long after the
+#: last write: callers repeat theirs every tick as the keep-alive, the robot keeps a command
+#: until it gets another, and this many repeats cover a byte lost on the wire.
+RESEND_SAME_S = 0.5
 
 #: After a stop, frames may show the old requested speed this long before it is a runaway.
 RUNAWAY_GRACE_S = 0.1
@@ -396,6 +417,7 @@ class Roomba:
         reconnect_backoff_s: tuple[float, float] = (0.1, 2.0),
         threaded: bool | None = None,
         max_events: int = 256,
+        sensing: str = "stream",
     ) -> None:
         if not url:
             raise ValueError("url: a serial port or URL is needed (e.g. /dev/ttyUSB0, sim://NAME)")
@@ -412,6 +434,8 @@ class Roomba:
             )
         if baudrate <= 0:
             raise ValueError(f"baudrate must be > 0, got {baudrate}")
+        if sensing not in SENSING_MODES:
+            raise ValueError(f"sensing must be one of {SENSING_MODES}, got {sensing!r}")
         packets = tuple(stream_packets)
         missing = [p for p in REQUIRED_PACKETS if p not in packets]
         if missing:
@@ -428,7 +452,18 @@ class Roomba:
         self.brc_wake = brc_wake
         self.reconnect_backoff_s = (float(low), float(high))
         self.threaded = (not self.clock.is_virtual) if threaded is None else threaded
-        self._parser = oi.StreamParser(packets)
+        if sensing == "query" and self.threaded:
+            raise ValueError(
+                "sensing='query' needs a polled driver (a virtual clock, or threaded=False): "
+                "a reader thread reads a stream"
+            )
+        self.sensing = sensing
+        self._parser: oi.StreamParser | oi.QueryParser = (
+            oi.StreamParser(packets) if sensing == "stream" else oi.QueryParser(packets)
+        )
+        self._query = oi.query_list(packets)
+        self._queries_out = 0  # queries asked and not yet answered
+        self._query_sent_at = -math.inf
         self._layout = _FrameLayout(packets)
         self._lock = threading.RLock()
         self._serial: Any = None
@@ -445,6 +480,7 @@ class Roomba:
         self._last_frame_time = 0.0
         self._commanded: tuple[int, int] = (0, 0)
         self._last_command_time = 0.0
+        self._last_drive_write = -math.inf
         self._reconnects = 0
         self._backoff = self.reconnect_backoff_s[0]
         self._next_reconnect = 0.0
@@ -562,7 +598,12 @@ class Roomba:
         port.write(oi.start())
         if real:
             self.clock.sleep(START_SETTLE_S)
-        port.write(oi.safe() + self._stream_command)
+        if self.sensing == "stream":
+            port.write(oi.safe() + self._stream_command)
+        else:  # a robot left streaming by an earlier program would fill the answers' buffer
+            port.write(oi.safe() + oi.pause_resume_stream(False))
+            port.reset_input_buffer()
+            self._queries_out = 0
         self._parser.reset()
         self._safe_mode_ok = True
 
@@ -604,13 +645,58 @@ class Roomba:
             if self.threaded:
                 self._watchdog(now)
                 return 0
+            port = self._serial
             try:
-                waiting = self._serial.in_waiting
-                data = self._serial.read(waiting) if waiting else b""
+                if self.sensing == "query":
+                    return self._apply(self._ask(port, now), now)
+                waiting = port.in_waiting
+                data = port.read(waiting) if waiting else b""
             except (OSError, ValueError) as exc:
                 self._link_lost(exc)
                 return 0
             return self._process(data, now)
+
+    def _ask(self, port: Any, now: float) -> list[tuple[int, ...]]:
+        """Query mode's read: the answers that came, then a new query when one is due (and
+        its answer, when the robot gave it at once, as a simulated one does)."""
+        waiting = port.in_waiting
+        batch = self._feed_answers(port.read(waiting) if waiting else b"")
+        if self._query_due(now):
+            port.write(self._query)
+            self._queries_out += 1
+            self._query_sent_at = now
+            waiting = port.in_waiting
+            if waiting:
+                batch += self._feed_answers(port.read(waiting))
+        return batch
+
+    def _feed_answers(self, data: bytes) -> list[tuple[int, ...]]:
+        """The answers in ``data`` to the queries asked; whatever else came is dropped (with
+        no query out, nothing the robot sends can be an answer, and a stray byte kept in the
+        buffer would put every later answer out of step)."""
+        parser = self._parser
+        assert isinstance(parser, oi.QueryParser)
+        if self._queries_out == 0:
+            if data or parser.buffered:
+                parser.feed_values(data, expected=0)
+            return []
+        batch = parser.feed_values(data, expected=self._queries_out) if data else []
+        self._queries_out -= len(batch)
+        if self._queries_out == 0 and parser.buffered:
+            parser.discard()
+        return batch
+
+    def _query_due(self, now: float) -> bool:
+        """Whether to ask now: the last query was answered, or went unanswered for half the
+        stale limit (it is then forgotten, with any part of an answer, so a late answer
+        cannot be read out of step)."""
+        if self._queries_out == 0:
+            return True
+        if now - self._query_sent_at >= self.stale_limit_s / 2:
+            self._parser.reset()
+            self._queries_out = 0
+            return True
+        return False
 
     def wait_for_state(self, timeout_s: float) -> SensorState | None:
         """Wait (clock time) for a frame newer than the current one; None on timeout."""
@@ -636,7 +722,10 @@ class Roomba:
         listeners may read :attr:`state`, and after the batch. A frame byte-identical to
         the one before (the parser hands back the same tuple) needs no decoding at all.
         """
-        batch = self._parser.feed_values(data) if data else []
+        return self._apply(self._parser.feed_values(data) if data else [], now)
+
+    def _apply(self, batch: list[tuple[int, ...]], now: float) -> int:
+        """The per-frame path of :meth:`_process` for frames (or answers) already cut."""
         if batch:
             self._last_frame_time = now
             layout = self._layout
@@ -874,7 +963,8 @@ class Roomba:
         """Run each wheel (mm/s, -500..500; clipped to the speed limit).
 
         Raises ValueError outside the OI's range and :class:`MotionRefused` when the safety
-        rules forbid the motion. Sending a command also feeds the command timeout.
+        rules forbid the motion. Every call feeds the command timeout; the command itself is
+        only written when it changes, or :data:`RESEND_SAME_S` after it was last written.
         """
         limit = self.speed_limit_mm_s
         if (
@@ -900,7 +990,9 @@ class Roomba:
                 log.debug("base: robot in %s mode; sending Safe again", self._state.mode_name)
                 self._write(oi.safe())
                 self._safe_mode_ok = True
-            self._write(oi.drive_direct(left, right))
+            if (left, right) != self._commanded or now - self._last_drive_write >= RESEND_SAME_S:
+                self._write(oi.drive_direct(left, right))
+                self._last_drive_write = now
             self._commanded = (left, right)
             self._last_command_time = now
 
@@ -936,13 +1028,13 @@ class Roomba:
             self._commanded = (0, 0)
             self._last_command_time = self.clock.now()
             if self._opened and self._link_state == "up":
-                self._last_stop_sent = self.clock.now()
+                self._last_stop_sent = self._last_drive_write = self.clock.now()
                 with contextlib.suppress(MotionRefused):
                     self._write(oi.drive_direct(0, 0))
 
     def _send_stop(self) -> None:
         self._commanded = (0, 0)
-        self._last_stop_sent = self.clock.now()
+        self._last_stop_sent = self._last_drive_write = self.clock.now()
         with contextlib.suppress(MotionRefused):
             self._write(oi.drive_direct(0, 0))
 

@@ -31,6 +31,7 @@ import logging
 import math
 import operator
 import random
+import struct
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -111,6 +112,26 @@ class _StreamPlan:
         self.light = any(pid in _LIGHT_IDS for pid in ids)
         self.last_fields: tuple[int, ...] | None = None
         self.last_frame = b""
+
+
+class _QueryPlan:
+    """How to answer one Query List / Sensors request, worked out the first time it comes.
+
+    A polled driver asks the same question every tick, so the answer is the values picked
+    in one C call from ``steady + moving`` (see :data:`_SOURCE_IDS`) and packed by one
+    precompiled struct; packets 19/20 are read (and reset) per answer.
+    """
+
+    def __init__(self, singles: tuple[int, ...]) -> None:
+        unmodelled = _SOURCE_INDEX[_UNMODELLED]
+        slots = [_SOURCE_INDEX.get(pid, unmodelled) for pid in singles]
+        pick = operator.itemgetter(*slots)
+        self.pick: Callable[[tuple[int, ...]], tuple[int, ...]] = (
+            pick if len(slots) > 1 else (lambda values: (pick(values),))
+        )
+        self.struct = struct.Struct(">" + "".join(oi.PACKETS[pid].fmt[1:] for pid in singles))
+        self.odometers = tuple((i, pid) for i, pid in enumerate(singles) if pid in _ODOMETER_IDS)
+        self.light = any(pid in _LIGHT_IDS for pid in singles)
 
 
 @dataclass(frozen=True)
@@ -241,6 +262,7 @@ class SimRoomba:
         # stream
         self._stream_ids: tuple[int, ...] = ()
         self._plan: _StreamPlan | None = None
+        self._query_plans: dict[tuple[int, ...], _QueryPlan] = {}
         self._stream_on = False
         self._stream_start = 0.0
         self._frame_index = 0
@@ -329,7 +351,8 @@ class SimRoomba:
             self._corrupt_frames += count
 
     def pause_stream(self, seconds: float) -> None:
-        """Send no stream frames for ``seconds`` from now (the physics keeps running)."""
+        """Send no sensor data for ``seconds`` from now: no stream frames and no answers to
+        queries (commands are still obeyed, the physics keeps running); 0 ends a pause."""
         if seconds < 0:
             raise ValueError(f"seconds must be >= 0, got {seconds}")
         with self._lock:
@@ -1264,13 +1287,23 @@ class SimRoomba:
         self._song_until = self._t + duration
 
     def _answer(self, ids: tuple[int, ...]) -> None:
-        try:
-            singles = oi.expand_packet_ids(ids)
-        except ValueError:
-            log.debug("sim: ignoring a query for unknown packets %s", ids)
+        if self._t < self._pause_until:
             return
-        values = self._sensor_values(singles)
-        self._send(b"".join(oi.PACKETS[p].encode(values[p]) for p in singles))
+        plan = self._query_plans.get(ids)
+        if plan is None:
+            try:
+                singles = oi.expand_packet_ids(ids)
+            except ValueError:
+                log.debug("sim: ignoring a query for unknown packets %s", ids)
+                return
+            plan = self._query_plans[ids] = _QueryPlan(singles)
+        values = plan.pick(self._steady_values() + self._moving_values(plan.light))
+        if plan.odometers:
+            changed = list(values)
+            for index, pid in plan.odometers:
+                changed[index] = self._read_odometer(pid)
+            values = tuple(changed)
+        self._send(plan.struct.pack(*values))
 
     def _start_stream(self, ids: tuple[int, ...]) -> None:
         if not ids or any(p not in oi.PACKETS for p in ids):
