@@ -113,3 +113,125 @@ def test_a_pressed_bumper_after_measuring_is_recovered_from(tmp_path):
         assert not math.isclose(end.theta, start.theta)  # and turned away
     finally:
         rt.close()
+
+
+def _guard(rt):
+    return next(n for n in rt.root.iterate() if n.name == "Safety guard")
+
+
+def _run_until_performing(rt):
+    def performing(r):
+        tip = r.root.tip()
+        return tip is not None and tip.name in PERFORMING and r.robot.base.commanded != (0, 0)
+
+    assert rt.run(until=performing, seconds=900) == "until"
+    return rt.root.tip().name
+
+
+def _hold_then_resume(rt, reason, inject, undo, *, max_hold_ticks=40, robot_hears=True):
+    """Inject a hazard while a behaviour performs; the guard must hold the robot still with
+    ``reason`` until ``undo``, then recover and let the round finish. A robot that cannot
+    hear (cable out) keeps its last command, as a real one does: then the driver must have
+    stopped commanding it, and the robot must be stopped once the link is back."""
+    performer = _run_until_performing(rt)
+    interactions = rt.counts.interactions
+    inject(rt)
+    guard = _guard(rt)
+    for _ in range(max_hold_ticks):
+        rt.step()
+        if guard.phase == "hold":
+            break
+    assert guard.phase == "hold" and guard._reason == reason
+    rt.step()
+    now = statuses(rt)
+    assert now["Safety guard"] == "RUNNING"
+    assert now[performer] == "INVALID"  # the performance was pre-empted
+
+    def still():
+        if robot_hears:
+            return rt.robot.sim.roomba.wheel_velocities == (0, 0)
+        return rt.robot.base.commanded == (0, 0)
+
+    assert still()
+    assert not rt.robot.antenna.waving
+    for _ in range(30):  # held: nothing moves however long the hazard lasts
+        rt.step()
+        assert still()
+        assert guard.phase == "hold"
+    assert guard.handled.get(reason) == 1
+    undo(rt)
+    assert rt.run(until=lambda r: guard.phase == "clear", seconds=30) == "until"
+    assert rt.run(until=lambda r: r.counts.interactions > interactions, seconds=600) == "until"
+    return guard
+
+
+def test_a_cliff_while_performing_holds_the_robot_then_it_backs_off_and_resumes(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5")
+    try:
+        reversed_after_cliff = []
+
+        def undo(r):
+            r.robot.sim.roomba.set_cliff("front_left", False)
+            r.step()
+            r.step()
+            reversed_after_cliff.append(r.robot.base.commanded)
+
+        _hold_then_resume(rt, "cliff", lambda r: r.robot.sim.roomba.set_cliff("front_left"), undo)
+        left, right = reversed_after_cliff[0]
+        assert left < 0 and right < 0  # backed away from the edge before resuming
+    finally:
+        rt.close()
+
+
+def test_a_wheel_drop_holds_the_robot_until_it_is_put_down(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5")
+    try:
+        _hold_then_resume(
+            rt,
+            "wheel-drop",
+            lambda r: r.robot.sim.roomba.set_wheel_drop("left"),
+            lambda r: r.robot.sim.roomba.set_wheel_drop("left", False),
+        )
+    finally:
+        rt.close()
+
+
+def test_stale_sensor_data_holds_the_robot_until_answers_come_again(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5")
+    try:
+        _hold_then_resume(
+            rt,
+            "stale",
+            lambda r: r.robot.sim.roomba.pause_stream(3600.0),  # it hears, but says nothing
+            lambda r: r.robot.sim.roomba.pause_stream(0.0),
+        )
+        kinds = [e.kind for e in rt.robot.base.events]
+        assert "stale-stop" in kinds
+    finally:
+        rt.close()
+
+
+def test_a_lost_link_holds_the_robot_until_the_driver_reconnects(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5")
+    stopped_on_return = []
+
+    def reconnect(r):
+        r.robot.sim.roomba.reconnect()
+        r.run(until=lambda x: x.robot.base.link_state == "up", seconds=5)
+        # the driver's handshake (Start) stops whatever the robot kept doing while cut off
+        stopped_on_return.append(r.robot.sim.roomba.wheel_velocities == (0, 0))
+
+    try:
+        _hold_then_resume(
+            rt,
+            "link-down",
+            lambda r: r.robot.sim.roomba.disconnect(),
+            reconnect,
+            robot_hears=False,
+        )
+        assert stopped_on_return == [True]
+        kinds = [e.kind for e in rt.robot.base.events]
+        assert "link-down" in kinds and "link-up" in kinds
+        assert rt.robot.base.link_state == "up"
+    finally:
+        rt.close()

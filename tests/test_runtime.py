@@ -136,7 +136,7 @@ def test_no_real_sleep_on_a_virtual_clock(tmp_path, monkeypatch):
         wall = time.perf_counter()
         rt.run(seconds=120)
         wall = time.perf_counter() - wall
-        assert rt.now >= 120
+        assert rt.now >= 120 - 1e-9  # (1200 additions of 0.1 s: float rounding)
     finally:
         rt.close()
     assert wall < 120  # loosely: far faster than real time, with no sleeping at all

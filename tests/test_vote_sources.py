@@ -1,0 +1,170 @@
+"""The terminal and the Roomba's buttons as vote sources: each answers the open question
+through the vote box, never blocks the tick, and ignores what is not an answer."""
+
+from __future__ import annotations
+
+import io
+import os
+import time
+
+import pytest
+
+from app.testing import simulated_robot
+from app.vote_sources import RoombaButtonVoter, TerminalVoter
+from app.votes import VoteBox
+
+CLEAN, SPOT, DOCK = 1, 2, 4  # packet 18 bits
+
+
+def _ask(box: VoteBox, now: float = 0.0, timeout_s: float = 30.0):
+    return box.open((1, 2), 3, 0, labels=("lively", "calm"), now=now, timeout_s=timeout_s)
+
+
+def _wait_for(predicate, poll, seconds: float = 5.0) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        poll()
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+# ---- the terminal -------------------------------------------------------------------------
+
+
+def test_a_typed_answer_is_submitted_on_the_next_poll_and_the_prompt_names_both() -> None:
+    box = VoteBox()
+    read_fd, write_fd = os.pipe()
+    out = io.StringIO()
+    with os.fdopen(read_fd, "r") as stream, os.fdopen(write_fd, "w") as typed:
+        voter = TerminalVoter(box, stream=stream, out=out)
+        question = _ask(box)
+        assert "1 = lively, 2 = calm" in out.getvalue()
+        t0 = time.perf_counter()
+        voter.poll(1.0)  # nothing typed yet: returns at once, answers nothing
+        assert time.perf_counter() - t0 < 0.05
+        assert box.answer_for(question.id) is None
+        typed.write("2\n")
+        typed.flush()
+        assert _wait_for(lambda: box.answer_for(question.id) is not None, lambda: voter.poll(2.0))
+        answer = box.answer_for(question.id)
+        assert answer is not None
+        assert (answer.choice, answer.winner, answer.loser, answer.source) == (
+            "second",
+            0,
+            3,
+            "terminal",
+        )
+
+
+@pytest.mark.parametrize("line", ["first", " FIRST ", "1"])
+def test_the_first_behaviour_can_be_typed_as_a_word_or_a_number(line: str) -> None:
+    box = VoteBox()
+    voter = TerminalVoter(box, stream=io.StringIO(line + "\n"), out=io.StringIO())
+    question = _ask(box)
+    assert _wait_for(lambda: box.answer_for(question.id) is not None, lambda: voter.poll(1.0))
+    answer = box.answer_for(question.id)
+    assert answer is not None and answer.choice == "first" and answer.winner == 3
+
+
+def test_what_is_not_an_answer_is_explained_and_never_becomes_a_vote() -> None:
+    box = VoteBox()
+    out = io.StringIO()
+    read_fd, write_fd = os.pipe()
+    with os.fdopen(read_fd, "r") as stream, os.fdopen(write_fd, "w") as typed:
+        voter = TerminalVoter(box, stream=stream, out=out)
+        typed.write("2\n")  # with no question open: told so, and not kept for the next one
+        typed.flush()
+        assert _wait_for(lambda: "no question is open" in out.getvalue(), lambda: voter.poll(0.5))
+        question = _ask(box, now=1.0)
+        typed.write("maybe\n\n")
+        typed.flush()
+        assert _wait_for(lambda: out.getvalue().count("please type") == 2, lambda: voter.poll(1.5))
+        assert box.answer_for(question.id) is None
+        typed.write("1\n")
+        typed.flush()
+        assert _wait_for(lambda: box.answer_for(question.id) is not None, lambda: voter.poll(2.0))
+        answer = box.answer_for(question.id)
+        assert answer is not None and answer.choice == "first"
+
+
+def test_an_answer_typed_after_the_deadline_is_refused() -> None:
+    box = VoteBox()
+    voter = TerminalVoter(box, stream=io.StringIO("1\n"), out=io.StringIO())
+    question = _ask(box, now=0.0, timeout_s=10.0)
+    time.sleep(0.2)  # let the reader thread queue the line
+    voter.poll(11.0)  # polled past the deadline
+    assert box.answer_for(question.id) is None
+
+
+# ---- the Roomba's buttons -----------------------------------------------------------------
+
+
+@pytest.fixture
+def robot():
+    with simulated_robot("2x3", seed=1) as robot:
+        yield robot
+
+
+def _press(robot, bits: int, voter: RoombaButtonVoter, ticks: int = 2) -> None:
+    """Hold ``bits`` for ``ticks`` ticks: the robot's answers carry packet 18."""
+    robot.sim.roomba.set_buttons(bits)
+    for _ in range(ticks):
+        robot.clock.advance(0.1)
+        robot.poll()
+        voter.poll(robot.clock.now())
+
+
+def test_clean_answers_first_and_spot_second_from_the_robots_own_bytes(robot) -> None:
+    box = VoteBox()
+    voter = RoombaButtonVoter(box, robot.base)
+    q1 = _ask(box, now=robot.clock.now())
+    _press(robot, CLEAN, voter)
+    _press(robot, 0, voter)
+    a1 = box.answer_for(q1.id)
+    assert a1 is not None and (a1.choice, a1.source) == ("first", "buttons")
+    q2 = _ask(box, now=robot.clock.now())
+    _press(robot, SPOT, voter)
+    a2 = box.answer_for(q2.id)
+    assert a2 is not None and a2.choice == "second"
+
+
+def test_a_held_button_is_one_press_and_counts_only_for_the_question_it_was_pressed_for(
+    robot,
+) -> None:
+    box = VoteBox()
+    voter = RoombaButtonVoter(box, robot.base)
+    q1 = _ask(box, now=robot.clock.now())
+    _press(robot, CLEAN, voter, ticks=5)  # held across five ticks
+    assert box.answer_for(q1.id) is not None
+    q2 = _ask(box, now=robot.clock.now())
+    _press(robot, CLEAN, voter, ticks=5)  # still held: not a new press
+    assert box.answer_for(q2.id) is None
+    _press(robot, 0, voter)
+    _press(robot, SPOT, voter)
+    answer = box.answer_for(q2.id)
+    assert answer is not None and answer.choice == "second"
+
+
+def test_both_buttons_at_once_or_another_button_is_no_vote(robot) -> None:
+    box = VoteBox()
+    voter = RoombaButtonVoter(box, robot.base)
+    question = _ask(box, now=robot.clock.now())
+    _press(robot, CLEAN | SPOT, voter)
+    _press(robot, 0, voter)
+    _press(robot, DOCK, voter)
+    assert box.answer_for(question.id) is None
+
+
+def test_the_buttons_can_be_chosen_and_must_be_two_real_different_ones(robot) -> None:
+    box = VoteBox()
+    voter = RoombaButtonVoter(box, robot.base, first_button="dock", second_button="clean")
+    question = _ask(box, now=robot.clock.now())
+    _press(robot, DOCK, voter)
+    answer = box.answer_for(question.id)
+    assert answer is not None and answer.choice == "first"
+    with pytest.raises(ValueError, match="unknown button 'power'"):
+        RoombaButtonVoter(box, robot.base, first_button="power")
+    with pytest.raises(ValueError, match="two different buttons"):
+        RoombaButtonVoter(box, robot.base, first_button="spot", second_button="spot")
