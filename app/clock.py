@@ -59,8 +59,9 @@ class VirtualClock:
         self._lock = threading.Lock()
 
     def now(self) -> float:
-        with self._lock:
-            return self._now
+        # no lock: reading one attribute is atomic, and ``advance`` replaces the float
+        # whole (the loop reads the clock a dozen times per tick)
+        return self._now
 
     def advance(self, seconds: float) -> float:
         """Move time forward by ``seconds`` (must be >= 0); returns the new reading."""

@@ -172,6 +172,8 @@ class _TransitionRecorder:
 
     def record(self, tick: int, now: float) -> None:
         nodes, last = self.nodes, self.last
+        if [n.status for n in nodes] == last:  # most ticks change nothing
+            return
         for i, node in enumerate(nodes):
             status = node.status
             if status is not last[i]:

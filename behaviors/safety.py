@@ -108,21 +108,19 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
         return self._recover(base, now)
 
     def _hold_reason(self, base: Any) -> str | None:
-        if base.link_state != "up":
+        link, state, age = base.health()
+        if link != "up":
             return "link-down"
-        state = base.state
-        age = base.frame_age_s
         assert self.services is not None
         if state is None or age is None or age > self.services.config.tree.safety.stale_s:
             return "stale"
-        if state.wheel_drop:
+        if state.wheel_drop_left or state.wheel_drop_right:
             return "wheel-drop"
         if state.cliff:
             return "cliff"
         return None
 
     def _bump(self, base: Any, events: list[tuple[RoombaEvent, bool]]) -> str | None:
-        handled_now = bool(self.bb.get(BUMPS_HANDLED))
         for event, handled in events:
             if event.kind == "bump-stop":
                 if handled:
@@ -130,7 +128,7 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
                     continue
                 return event.detail
         state = base.state
-        if state is not None and state.bumped and not handled_now:
+        if state is not None and state.bumped and not self.bb.get(BUMPS_HANDLED):
             return "bumper pressed"
         return None
 

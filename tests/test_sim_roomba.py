@@ -569,3 +569,17 @@ def test_bumper_bits_follow_a_turn_at_a_wall_frame_by_frame(rate: int) -> None:
         assert frame[7] & 3 == expected, (heading, frame[7])
         checked += 1
     assert checked > 20
+
+
+def test_the_command_log_keeps_the_newest_commands_within_its_limit() -> None:
+    from app.hardware.sim_roomba import CommandLog, CommandRecord
+
+    log = CommandLog(limit=100)
+    for i in range(1000):
+        log.append(CommandRecord(float(i), 145, b"", True))
+    assert len(log) <= 100
+    assert log[-1].time == 999.0  # the newest is always kept
+    assert log.dropped + len(log) == 1000
+    assert [r.time for r in log] == sorted(r.time for r in log)  # still oldest first
+    with pytest.raises(ValueError, match="limit"):
+        CommandLog(limit=5)

@@ -20,7 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "tree", help="CPU per tick of the robot loop vs a bare py_trees tree; simulated speed"
     )
     t.add_argument("--mode", choices=("explore", "train", "validate"), default="train")
-    t.add_argument("--seconds", type=float, default=300.0, help="simulated seconds to run")
+    t.add_argument("--seconds", type=float, default=1800.0, help="simulated seconds to run")
+    t.add_argument(
+        "--sensing",
+        choices=("auto", "query", "stream"),
+        default="auto",
+        help="how the driver reads the simulated robot (auto: query; stream: a real robot's path)",
+    )
     t.add_argument("--quick", action="store_true", help="60 simulated seconds (a smoke run)")
     t.set_defaults(handler=_tree)
 
@@ -29,7 +35,8 @@ def _tree(args: argparse.Namespace) -> int:
     from app import bench_tree
 
     seconds = 60.0 if args.quick else args.seconds
-    print(bench_tree.report(bench_tree.bench_tree(mode=args.mode, seconds=seconds)))
+    result = bench_tree.bench_tree(mode=args.mode, seconds=seconds, sensing=args.sensing)
+    print(bench_tree.report(result))
     return 0
 
 

@@ -124,9 +124,22 @@ def run_repeats(
             finished = map(one_run, todo)
             _collect(finished, results, progress, total)
         else:
-            with multiprocessing.get_context().Pool(jobs, maxtasksperchild=20) as pool:
+            with multiprocessing.get_context().Pool(
+                jobs, initializer=_one_thread_per_worker, maxtasksperchild=20
+            ) as pool:
                 _collect(pool.imap_unordered(one_run, todo), results, progress, total)
     return {s: [results[(s, seed)] for seed in seeds] for s in strategies}
+
+
+def _one_thread_per_worker() -> None:
+    """A worker per core already fills the machine: OpenCV's own threads (the face search
+    uses every core by default) would only fight the other workers for them."""
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # (the detector then fails with its own message)
+        pass
 
 
 def _collect(

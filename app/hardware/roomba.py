@@ -61,6 +61,11 @@ DEFAULT_STREAM_PACKETS: tuple[int, ...] = (
     45, 46, 47, 48, 49, 50, 51,
 )  # fmt: skip
 
+#: A polled driver reads up to this much per read: its port has timeout 0, so a read returns
+#: what has arrived at once (one call, where asking ``in_waiting`` first takes two); a poll
+#: that came late leaves the rest for the next.
+POLL_READ_BYTES = 65536
+
 #: How a driver can read the sensors (see the module docstring).
 SENSING_MODES: tuple[str, ...] = ("stream", "query")
 
@@ -649,8 +654,7 @@ class Roomba:
             try:
                 if self.sensing == "query":
                     return self._apply(self._ask(port, now), now)
-                waiting = port.in_waiting
-                data = port.read(waiting) if waiting else b""
+                data = port.read(POLL_READ_BYTES)
             except (OSError, ValueError) as exc:
                 self._link_lost(exc)
                 return 0
@@ -659,15 +663,14 @@ class Roomba:
     def _ask(self, port: Any, now: float) -> list[tuple[int, ...]]:
         """Query mode's read: the answers that came, then a new query when one is due (and
         its answer, when the robot gave it at once, as a simulated one does)."""
-        waiting = port.in_waiting
-        batch = self._feed_answers(port.read(waiting) if waiting else b"")
+        batch = self._feed_answers(port.read(POLL_READ_BYTES))
         if self._query_due(now):
             port.write(self._query)
             self._queries_out += 1
             self._query_sent_at = now
-            waiting = port.in_waiting
-            if waiting:
-                batch += self._feed_answers(port.read(waiting))
+            data = port.read(POLL_READ_BYTES)
+            if data:
+                batch += self._feed_answers(data)
         return batch
 
     def _feed_answers(self, data: bytes) -> list[tuple[int, ...]]:
@@ -950,6 +953,14 @@ class Roomba:
         """Heading change since open, from the encoders (counter-clockwise positive)."""
         with self._lock:
             return self._angle_deg
+
+    def health(self) -> tuple[str, SensorState | None, float | None]:
+        """:attr:`link_state`, :attr:`state` and :attr:`frame_age_s` read together (one lock:
+        the safety guard asks every tick)."""
+        with self._lock:
+            state = self._state
+            age = None if state is None else self.clock.now() - self._last_frame_time
+            return self._link_state, state, age
 
     @property
     def frame_age_s(self) -> float | None:

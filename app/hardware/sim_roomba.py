@@ -35,7 +35,7 @@ import struct
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from app.clock import Clock
 from app.hardware import oi
@@ -134,14 +134,35 @@ class _QueryPlan:
         self.light = any(pid in _LIGHT_IDS for pid in singles)
 
 
-@dataclass(frozen=True)
-class CommandRecord:
-    """One complete command the robot received: when, which opcode, its data bytes."""
+class CommandRecord(NamedTuple):
+    """One complete command the robot received: when, which opcode, its data bytes.
+
+    (A named tuple: one is made for every command, two per tick in simulation.)"""
 
     time: float
     opcode: int
     args: bytes
     accepted: bool
+
+
+class CommandLog(list[CommandRecord]):
+    """The commands received, oldest first, keeping the last ``limit`` (a simulation of hours
+    receives millions; the oldest tenth is dropped at a time, so appends stay cheap)."""
+
+    def __init__(self, limit: int = 200_000) -> None:
+        super().__init__()
+        if limit < 10:
+            raise ValueError(f"limit must be >= 10, got {limit}")
+        self.limit = limit
+        #: How many records were dropped from the front so far.
+        self.dropped = 0
+
+    def append(self, record: CommandRecord) -> None:
+        if len(self) >= self.limit:
+            cut = self.limit // 10
+            del self[:cut]
+            self.dropped += cut
+        super().append(record)
 
 
 @dataclass(frozen=True)
@@ -263,6 +284,8 @@ class SimRoomba:
         self._stream_ids: tuple[int, ...] = ()
         self._plan: _StreamPlan | None = None
         self._query_plans: dict[tuple[int, ...], _QueryPlan] = {}
+        #: The last Query List as received (bytes, args, ids), for the polled driver's repeats.
+        self._last_query: tuple[bytes, bytes, tuple[int, ...]] | None = None
         self._stream_on = False
         self._stream_start = 0.0
         self._frame_index = 0
@@ -276,7 +299,7 @@ class SimRoomba:
         self.connected = True
         self.unresponsive = False
         # logs for tests and the dashboard
-        self.command_log: list[CommandRecord] = []
+        self.command_log = CommandLog()
         self.bump_onsets: list[float] = []
         self.wheel_stops: list[float] = []
         self.safety_stops: list[tuple[float, str]] = []
@@ -288,6 +311,18 @@ class SimRoomba:
         with self._lock:
             self._advance(self.clock.now())
             if not self.connected or self.unresponsive:
+                return
+            repeat = self._last_query
+            if (
+                repeat is not None
+                and data == repeat[0]
+                and not self._in
+                and self.mode != oi.MODE_OFF  # (Off obeys nothing but Start, Reset, Baud)
+            ):
+                # a polled driver's query, byte for byte the last one: what _parse_commands
+                # would do for it, without cutting it out of the input again
+                self.command_log.append(CommandRecord(self._t, oi.QUERY_LIST, repeat[1], True))
+                self._answer(repeat[2])
                 return
             self._in += data
             self._parse_commands()
@@ -1189,7 +1224,12 @@ class SimRoomba:
         return True
 
     def _execute(self, op: int, args: bytes) -> None:
-        if op == oi.DRIVE_DIRECT:  # first: the drive loop's keep-alive, ten times a second
+        if op == oi.QUERY_LIST:  # first: a polled driver asks every tick
+            ids = tuple(args[1:])
+            self._last_query = (bytes([op]) + args, args, ids)
+            self._answer(ids)
+            return  # (a query changes nothing the safe-mode check looks at)
+        if op == oi.DRIVE_DIRECT:  # the drive loop's commands
             right, left = _s16(args[0:2]), _s16(args[2:4])
             self._requested_velocity = (left + right) // 2
             self._requested_radius = 0
@@ -1238,8 +1278,6 @@ class SimRoomba:
             self._play(args[0])
         elif op == oi.SENSORS:
             self._answer((args[0],))
-        elif op == oi.QUERY_LIST:
-            self._answer(tuple(args[1:]))
         elif op == oi.STREAM:
             self._start_stream(tuple(args[1:]))
         elif op == oi.PAUSE_RESUME_STREAM:
