@@ -502,6 +502,8 @@ def _type_name(tp: Any) -> str:
 def _convert(value: Any, tp: Any, source: str, key: str) -> Any:
     origin = typing.get_origin(tp)
     if origin in (Union, types.UnionType):
+        if value is None and type(None) in typing.get_args(tp):
+            return None  # (TOML has no null; a dict from config_to_dict does: "not set")
         members = [a for a in typing.get_args(tp) if a is not type(None)]
         for member in members:
             try:

@@ -172,3 +172,17 @@ def test_the_message_format_is_file_key_problem(tmp_path: Path) -> None:
         f"{path}: antenna.backend: must be one of auto, roomba-pwm, sim, none; got 'servo'"
     )
     assert info.value.key == "antenna.backend" and info.value.source == str(path)
+
+
+def test_config_as_data_round_trips_with_unset_values() -> None:
+    """``config_to_dict`` keeps unset values as None (a run stores its config that way):
+    reading that data back must give the same config, not a type error on the None."""
+    from app.config import config_from_dict
+
+    config = config_from_dict({"map": {"rows": 6, "cols": 7}, "robot": {"sensing": "stream"}})
+    data = config_to_dict(config)
+    assert data["map"]["radius"] is None  # an unset optional value
+    again = config_from_dict(data)
+    assert config_to_dict(again) == data
+    with pytest.raises(ConfigError, match=r"map\.rows"):
+        config_from_dict({"map": {"rows": None}})  # None is no value for a required number
