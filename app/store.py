@@ -399,6 +399,11 @@ class Store:
                         self._conn.execute("ROLLBACK")
                     raise
 
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` ran (a closed store takes no more writes)."""
+        return self._closed
+
     def close(self) -> None:
         """Close the connection (idempotent)."""
         with self._lock:

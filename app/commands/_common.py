@@ -1,12 +1,62 @@
-"""Helpers shared by the sub-commands: loading the config named on the command line."""
+"""Helpers shared by the sub-commands: the config named on the command line, and SIGTERM
+while a command starts the robot."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import signal
+import threading
+from typing import Any
 
 from app.config import Config, load_config
+
+log = logging.getLogger(__name__)
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
     """The effective config: ``--config``, else ``$AFFECTA_CONFIG``, else the defaults."""
     return load_config(getattr(args, "config", None))
+
+
+class StartupSignals:
+    """SIGTERM from the moment a command starts opening the robot until its loop takes over.
+
+    The loop (:meth:`app.runtime.Runtime.run`) turns SIGTERM into a clean stop, but only once
+    it runs. Before that, SIGTERM's default action would end the process on the spot: the
+    robot opened and perhaps driving, the store open. Within this guard it raises
+    :class:`SystemExit` (status 143) instead, so the command's ``finally`` blocks and
+    :meth:`Runtime.open`'s own clean-up stop the robot and close the store. Once the loop
+    has returned, :meth:`stopping` makes a further SIGTERM wait for the shutdown to finish
+    rather than cut it short. Only the main thread can install handlers; elsewhere this
+    does nothing.
+    """
+
+    def __init__(self) -> None:
+        self._previous: Any = None
+        self._installed = False
+
+    def __enter__(self) -> StartupSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._raise)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGTERM, self._previous)
+            self._installed = False
+
+    def stopping(self) -> None:
+        """The loop is over: let the shutdown run to its end whatever arrives."""
+        if self._installed:
+            signal.signal(signal.SIGTERM, self._wait)
+
+    @staticmethod
+    def _raise(signo: int, frame: Any) -> None:
+        log.warning("signal %d while starting: stopping the robot and closing the store", signo)
+        raise SystemExit(128 + signo)
+
+    @staticmethod
+    def _wait(signo: int, frame: Any) -> None:
+        log.warning("signal %d: already stopping; the store is being closed", signo)

@@ -12,7 +12,7 @@ import argparse
 import sys
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.commands._common import config_from_args
+from app.commands._common import StartupSignals, config_from_args
 from app.store import StoreError, resolve_state_dir
 
 MODES = ("explore", "train", "validate")
@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    with StartupSignals() as signals:  # SIGTERM before the loop runs still stops cleanly
+        return _run_guarded(args, signals)
+
+
+def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     from app.hardware import HardwareError
     from app.memory import MapMismatchError
     from app.runtime import Runtime
@@ -61,21 +66,18 @@ def _run(args: argparse.Namespace) -> int:
         )
     except (HardwareError, StoreError, MapMismatchError) as exc:
         raise UserError(str(exc)) from None
-    if args.votes in ("buttons", "both"):
-        rt.sources.append(RoombaButtonVoter(votebox, rt.robot.base))
     web = None
-    if config.web.enabled:
-        from app.commands._web import start_web
-
-        try:
-            web = start_web(config, rt, state, fallback_port=False)
-        except BaseException:
-            rt.close()
-            raise
-    seconds = None if args.minutes is None else args.minutes * 60
     try:
+        if args.votes in ("buttons", "both"):
+            rt.sources.append(RoombaButtonVoter(votebox, rt.robot.base))
+        if config.web.enabled:
+            from app.commands._web import start_web
+
+            web = start_web(config, rt, state, fallback_port=False)
+        seconds = None if args.minutes is None else args.minutes * 60
         reason = rt.run(seconds=seconds)
     finally:
+        signals.stopping()
         if web is not None:
             web.stop()
         rt.close()

@@ -14,13 +14,19 @@ import dataclasses
 import errno
 import sys
 import time
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.commands._common import config_from_args
+from app.commands._common import StartupSignals, config_from_args
 from app.config import Config, parse_room
 from app.learning import STRATEGIES
 from app.memory import MapMismatchError
 from app.store import StoreError, resolve_state_dir
+
+if TYPE_CHECKING:  # (imported when a simulation runs: the commands load fast)
+    from app.runtime import Runtime
+    from app.sim.world import SimWorld
 
 MODES = ("explore", "train", "validate")
 
@@ -86,8 +92,12 @@ def simulation_config(config: Config, args: argparse.Namespace) -> Config:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    with StartupSignals() as signals:  # SIGTERM before the loop runs still stops cleanly
+        return _simulate_guarded(args, signals)
+
+
+def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     from app.behavior_table import BehaviorTableError
-    from app.run_summary import format_summary, summarise
     from app.runtime import Runtime
     from app.sim.world import SimWorld
 
@@ -104,18 +114,33 @@ def _simulate(args: argparse.Namespace) -> int:
     except (StoreError, MapMismatchError, BehaviorTableError, HardwareError) as exc:
         raise UserError(str(exc)) from None
     web_on = args.web if args.web is not None else config.web.enabled is not False
-    if args.pace is not None and not args.pace > 0:
-        rt.close()
-        raise UserError(f"--pace must be > 0, got {args.pace}")
     web = None
-    if web_on:
-        from app.commands._web import start_web
+    try:
+        if args.pace is not None and not args.pace > 0:
+            raise UserError(f"--pace must be > 0, got {args.pace}")
+        if web_on:
+            from app.commands._web import start_web
 
-        try:
             web = start_web(config, rt, state, fallback_port=True)
-        except BaseException:
-            rt.close()
-            raise
+        reason, report = _simulate_loop(args, config, rt, world, state)
+    finally:
+        signals.stopping()
+        if web is not None:
+            web.stop()
+        rt.close()
+    if reason == "stopped":
+        print("affecta: interrupted; the store is closed and resumes next time", file=sys.stderr)
+    print(report)
+    return 130 if reason == "stopped" else 0
+
+
+def _simulate_loop(
+    args: argparse.Namespace, config: Config, rt: Runtime, world: SimWorld, state: Path
+) -> tuple[str, str]:
+    """Run the loop of ``affecta simulate`` on an opened runtime: why it stopped, and the
+    summary to print once the runtime is closed."""
+    from app.run_summary import format_summary, summarise
+
     seconds = config.sim.minutes * 60
     quiet = args.quiet
     start_wall = time.perf_counter()
@@ -134,38 +159,29 @@ def _simulate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
 
+    world.add_people(config.sim.people)
     try:
-        world.add_people(config.sim.people)
-        try:
-            reason = rt.run(
-                seconds=seconds, progress=progress, progress_every_s=60.0, pace=args.pace
-            )
-        except StoreError as exc:  # a full disk, the file gone: said, not a traceback
-            raise UserError(f"{exc}; what was acknowledged before is in the store") from None
-        except OSError as exc:  # the transition log's disk filled up before the store's
-            if exc.errno != errno.ENOSPC:
-                raise
-            raise UserError(
-                f"{state}: the disk is full ({exc.strerror}); "
-                "what was acknowledged before is in the store"
-            ) from None
-        wall = time.perf_counter() - start_wall
-        simulated = rt.now - start
-        stats = rt.stats
-        run_id = rt.memory.run_id
-        table = rt.services.table
-        data = summarise(rt.memory.store, run_id=run_id)
-    finally:
-        if web is not None:
-            web.stop()
-        rt.close()
-    if reason == "stopped":
-        print("affecta: interrupted; the store is closed and resumes next time", file=sys.stderr)
-    print(
-        f"simulated {simulated / 60:.1f} min of {args.mode} in the {world.room.name} "
-        f"({world.room_label}) in {wall:.1f} s ({simulated / max(wall, 1e-9):.0f}x real time); "
-        f"state in {state}"
+        reason = rt.run(seconds=seconds, progress=progress, progress_every_s=60.0, pace=args.pace)
+    except StoreError as exc:  # a full disk, the file gone: said, not a traceback
+        raise UserError(f"{exc}; what was acknowledged before is in the store") from None
+    except OSError as exc:  # the transition log's disk filled up before the store's
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise UserError(
+            f"{state}: the disk is full ({exc.strerror}); "
+            "what was acknowledged before is in the store"
+        ) from None
+    wall = time.perf_counter() - start_wall
+    simulated = rt.now - start
+    table = rt.services.table
+    data = summarise(rt.memory.store, run_id=rt.memory.run_id)
+    report = "\n".join(
+        [
+            f"simulated {simulated / 60:.1f} min of {args.mode} in the {world.room.name} "
+            f"({world.room_label}) in {wall:.1f} s ({simulated / max(wall, 1e-9):.0f}x real "
+            f"time); state in {state}",
+            format_summary(data, {i: table.label(i) for i in range(len(table))}),
+            f"ticks: {rt.stats.describe()}",
+        ]
     )
-    print(format_summary(data, {i: table.label(i) for i in range(len(table))}))
-    print(f"ticks: {stats.describe()}")
-    return 130 if reason == "stopped" else 0
+    return reason, report
