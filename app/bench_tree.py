@@ -49,6 +49,7 @@ class TreeBench:
     bare_full_us: float
     simulated_s: float
     cpu_s: float
+    wall_s: float
 
     @property
     def app_loop_us(self) -> float:
@@ -56,8 +57,13 @@ class TreeBench:
 
     @property
     def speed(self) -> float:
-        """Simulated seconds per second of the loop's CPU time (the bare trees, interleaved
+        """Simulated seconds per wall-clock second of the loop (the bare trees, interleaved
         for the comparison, are not counted)."""
+        return self.simulated_s / self.wall_s
+
+    @property
+    def cpu_speed(self) -> float:
+        """Simulated seconds per second of the loop's CPU time (all its threads)."""
         return self.simulated_s / self.cpu_s
 
 
@@ -228,6 +234,7 @@ def bench_tree(
                 bare_full_us=full_cpu / bare_ticks * 1e6,
                 simulated_s=rt.now - start,
                 cpu_s=app_cpu,
+                wall_s=loop_wall,
             )
         finally:
             rt.close()
@@ -249,6 +256,7 @@ def report(b: TreeBench) -> str:
             f"({ratio(b.app_loop_us)}; target <= 2x)",
             f"  simulated hardware (robot, camera, mic): {b.hardware_us:7.1f} µs",
             f"  whole loop (tick, robot, world):         {b.loop_us:7.1f} µs  ({ratio(b.loop_us)})",
-            f"  speed: {b.speed:.0f} simulated seconds per CPU second (target >= 1000x)",
+            f"  speed: {b.speed:.0f} simulated seconds per wall-clock second (target >= 1000x); "
+            f"{b.cpu_speed:.0f} per CPU second",
         ]
     )

@@ -44,7 +44,8 @@ def test_the_benchmark_splits_the_loop_into_app_and_simulated_hardware() -> None
     assert 0 < result.hardware_us < result.loop_us  # the robot's physics and answers
     assert 0 < result.tree_us < result.app_loop_us <= result.loop_us
     assert result.bare_shape_us < result.bare_full_us
-    assert result.speed == result.simulated_s / result.cpu_s
+    assert result.speed == result.simulated_s / result.wall_s
+    assert result.cpu_speed == result.simulated_s / result.cpu_s
     text = report(result)
     assert "every-node bare" in text and "sensing = query" in text
 
