@@ -25,7 +25,7 @@ from app.behavior_table import BehaviorSpec, BehaviorTable, Move
 from app.clock import Clock
 from app.hardware.roomba import MotionRefused
 from app.web.schema import publish_speech
-from behaviors.common import NODE, PAIR, PERFORMED, Services, Step
+from behaviors.common import ANSWER, NODE, PAIR, PERFORMED, Services, Step, reset_round
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +153,7 @@ class Performance:
 class PerformBehaviour(Step):
     """Perform the ``which`` behaviour: "first"/"second" of ``PAIR``, or "best" at ``NODE``."""
 
-    WRITES = (PERFORMED,)
+    WRITES = (PERFORMED, ANSWER)
 
     def __init__(self, which: str, limit_s: float = 30.0, name: str | None = None) -> None:
         if which not in ("first", "second", "best"):
@@ -194,9 +194,14 @@ class PerformBehaviour(Step):
 
     def on_tick(self) -> Status:
         if self._performance is None:
+            # forget the round, so the next pass measures anew: a failed step that stayed
+            # "done" before it would be failed again on every tick, never measuring again
             log.warning(
-                "perform %s: nothing to perform (no pair, or no votes at the node)", self.which
+                "perform %s: nothing to perform (no pair, or no votes at the node); "
+                "measuring again",
+                self.which,
             )
+            reset_round(self.bb)
             return Status.FAILURE
         finished = self._performance.step()
         if not finished and self.s.clock.now() - self._since > self.limit_s:

@@ -50,3 +50,25 @@ def test_unknown_mode_and_format_are_refused():
         create_tree(Config(), "dance")
     with pytest.raises(ValueError, match="unknown format"):
         render_tree(create_tree(Config(), "train"), "svg")
+
+
+def test_validation_at_a_node_without_votes_measures_again_instead_of_failing_every_tick(
+    tmp_path, caplog
+):
+    """An untrained map has no best behaviour anywhere: each round must end and the robot
+    measure again (one warning per round), not fail the same step on every tick."""
+    import logging
+
+    from tree_fixtures import open_runtime
+
+    rt = open_runtime(tmp_path, "validate")
+    try:
+        with caplog.at_level(logging.WARNING, logger="behaviors.perform"):
+            rt.run(seconds=600)
+        warnings = [r for r in caplog.records if "nothing to perform" in r.getMessage()]
+        measurements = rt.counts.measurements
+        assert measurements >= 3  # it kept measuring
+        assert 1 <= len(warnings) <= measurements  # once per round, not per tick
+        assert rt.counts.interactions == 0  # and validation never learns
+    finally:
+        rt.close()
