@@ -160,3 +160,23 @@ def test_missing_camera_index_points_at_dev_video() -> None:
     with pytest.raises(HardwareError) as info:
         OpenCVCamera(63).open()
     assert "/dev/video63" in info.value.fix and "usermod -aG video" in info.value.fix
+
+
+def test_the_scene_is_rendered_again_when_the_person_moves_and_reused_while_they_sit() -> None:
+    from app.hardware.camera import PersonView, SimScene
+
+    clock = VirtualClock()
+    scene = SimScene(PersonView(1.5, 0.1))
+    camera = SimCamera(PAPER_ROOMS["4x4"], clock, scene=scene, noise=0, width=320, height=240)
+    first = camera.read()
+    assert np.array_equal(camera.read(), first)  # the same person, sitting still
+    scene.person = PersonView(1.0, -0.2)  # they move nearer, to the other side
+    moved = camera.read()
+    assert not np.array_equal(moved, first)
+    scene.person = None
+    empty = camera.read()
+    assert np.array_equal(empty, camera.background(PAPER_ROOMS["4x4"]))
+    scene.person = PersonView(1.5, 0.1)
+    assert np.array_equal(camera.read(), first)  # back where they were: the same picture
+    first[:] = 0  # a caller scribbling on a frame does not change the next one
+    assert not np.array_equal(camera.read(), first)

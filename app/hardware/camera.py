@@ -156,6 +156,7 @@ class SimCamera:
         self._open = False
         self._backgrounds: dict[Room, Frame] = {}
         self._noise_bank: np.ndarray | None = None
+        self._scene: tuple[tuple[Room, PersonView | None], Frame] | None = None
         #: How many frames were rendered.
         self.frames = 0
 
@@ -176,10 +177,7 @@ class SimCamera:
     def read(self) -> Frame:
         import cv2
 
-        frame = self.background(self.room).copy()
-        person = self.scene.person_at(self._clock.now())
-        if person is not None:
-            self._draw_person(frame, person)
+        frame = self.scene_image(self.room, self.scene.person_at(self._clock.now())).copy()
         if self._noise > 0:
             raised, lowered = self._noise_field()
             cv2.add(frame, raised, dst=frame)  # saturating uint8 arithmetic: the clip is free
@@ -206,6 +204,21 @@ class SimCamera:
         dy, dx = self._rng.integers(0, _NOISE_MARGIN, size=2)
         window = self._noise_bank[:, dy : dy + self.height, dx : dx + self.width]
         return window[0], window[1]
+
+    def scene_image(self, room: Room, person: PersonView | None) -> Frame:
+        """The noiseless frame of ``room`` with ``person`` in it (the last one is cached: a
+        participant sits still for minutes, so only the sensor noise changes per frame).
+        Callers must not modify it."""
+        key = (room, person)
+        cached = self._scene
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        image = self.background(room)
+        if person is not None:
+            image = image.copy()
+            self._draw_person(image, person)
+        self._scene = (key, image)
+        return image
 
     def background(self, room: Room) -> Frame:
         """The room's noiseless wall and floor (cached per room)."""
