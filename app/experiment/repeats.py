@@ -124,11 +124,28 @@ def run_repeats(
             finished = map(one_run, todo)
             _collect(finished, results, progress, total)
         else:
-            with multiprocessing.get_context().Pool(
+            with _worker_context().Pool(
                 jobs, initializer=_one_thread_per_worker, maxtasksperchild=20
             ) as pool:
                 _collect(pool.imap_unordered(one_run, todo), results, progress, total)
     return {s: [results[(s, seed)] for seed in seeds] for s in strategies}
+
+
+def _worker_context() -> Any:
+    """Workers forked from a clean server process, not from this one.
+
+    Forking the caller would copy whatever it runs (a web server's threads, OpenCV's thread
+    pool after a face search), and a child that touches such a copy (OpenCV's pool, a lock a
+    thread held) can hang for good. The fork server starts with the simulation's modules
+    loaded and nothing running, so its children start fast and clean. Where there is none
+    (not on Linux or macOS), workers are spawned.
+    """
+    methods = multiprocessing.get_all_start_methods()
+    if "forkserver" not in methods:
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["app.experiment.protocol", "app.experiment.summary"])
+    return context
 
 
 def _one_thread_per_worker() -> None:
