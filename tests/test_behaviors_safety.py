@@ -3,9 +3,11 @@ robot recovers, and the task resumes where it was."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
-from tree_fixtures import open_runtime, statuses
+import pytest
+from tree_fixtures import open_runtime, quick_config, statuses
 
 from app.hardware.sim_roomba import Pose
 
@@ -165,8 +167,13 @@ def _hold_then_resume(rt, reason, inject, undo, *, max_hold_ticks=40, robot_hear
     return guard
 
 
-def test_a_cliff_while_performing_holds_the_robot_then_it_backs_off_and_resumes(tmp_path):
-    rt = open_runtime(tmp_path, "train", room="6x5")
+@pytest.mark.parametrize("sensing", ["query", "stream"])
+def test_a_cliff_while_performing_holds_the_robot_then_it_backs_off_and_resumes(tmp_path, sensing):
+    """Both ways of reading the robot: the simulation's query, and a real robot's stream."""
+    config = quick_config(0)
+    config = dataclasses.replace(config, robot=dataclasses.replace(config.robot, sensing=sensing))
+    rt = open_runtime(tmp_path, "train", room="6x5", config=config)
+    assert rt.robot.base.sensing == sensing
     try:
         reversed_after_cliff = []
 

@@ -40,7 +40,7 @@ def test_the_shaped_bare_tree_runs_the_guard_and_the_first_task_leaf_only() -> N
 
 def test_the_benchmark_splits_the_loop_into_app_and_simulated_hardware() -> None:
     result = bench_tree(seconds=20.0, mode="explore")
-    assert result.ticks == 200 and result.sensing == "query"
+    assert 200 <= result.ticks <= 201 and result.sensing == "query"  # (0.1 s steps, in float)
     assert 0 < result.hardware_us < result.loop_us  # the robot's physics and answers
     assert 0 < result.tree_us < result.app_loop_us <= result.loop_us
     assert result.bare_shape_us < result.bare_full_us

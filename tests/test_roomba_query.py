@@ -18,8 +18,8 @@ from app.config import config_from_dict
 from app.hardware import oi
 from app.hardware.protocol_sim import unregister_sim
 from app.hardware.robot import build_robot
-from app.hardware.roomba import DEFAULT_STREAM_PACKETS, Roomba
-from app.hardware.sim_roomba import DOCK_TEXT
+from app.hardware.roomba import DEFAULT_STREAM_PACKETS, MotionRefused, Roomba
+from app.hardware.sim_roomba import DOCK_TEXT, Pose
 from app.sim.room import Room
 
 __all__ = ["link"]  # fixture used by name
@@ -238,3 +238,108 @@ def test_config_sensing_auto_is_query_on_a_virtual_clock_and_checks_a_real_one()
             config_from_dict({"robot": {"backend": "roomba", "sensing": "query"}}),
             clock=MonotonicClock(),
         )
+
+
+@pytest.mark.parametrize("length", [1, 10, 27, 30, 38])
+def test_junk_shorter_than_an_answer_is_dropped_not_read_with_the_next(
+    polled: tuple[SimLink, Roomba], length: int
+) -> None:
+    """Zeros and ones pass most range checks: kept in the buffer, they would shift the next
+    answer into a plausible but false one (mode Off, no bumpers, wild encoders)."""
+    link, roomba = polled
+    roomba.turn_in_place(100)
+    run(link, roomba, TICK_S, step=TICK_S)
+    distance = roomba.distance_mm
+    link.sim.inject_junk(bytes([0, 1] * 20)[:length])
+    link.clock.advance(TICK_S)
+    assert roomba.poll() == 1  # this tick's answer, whole and in step
+    state = roomba.state
+    assert state is not None and state.oi_mode == oi.MODE_SAFE
+    assert [e.kind for e in roomba.events] == []  # no false safe-mode-lost, no false stop
+    assert abs(roomba.distance_mm - distance) < 5  # turning in place: no jump in odometry
+    assert roomba.parser_stats.skipped_bytes == length
+
+
+def test_a_command_the_robot_never_heard_is_sent_again(polled: tuple[SimLink, Roomba]) -> None:
+    link, roomba = polled
+    roomba.drive_straight(150)
+    run(link, roomba, TICK_S, step=TICK_S)
+    link.sim.set_unresponsive(True)
+    roomba.turn_in_place(100)  # lost: the robot is deaf for this one command
+    link.sim.set_unresponsive(False)
+    assert link.sim.wheel_velocities == (150, 150)
+    for _ in range(3):
+        link.clock.advance(TICK_S)
+        roomba.poll()
+    # the answers report 150/150 while 100/-100 is in force: written again, not in 0.5 s
+    assert link.sim.wheel_velocities == (-100, 100)
+
+
+def test_a_robot_pushing_into_a_wall_on_a_lost_command_is_put_right_at_once(
+    link: SimLink,
+) -> None:
+    """The driver believes it turns in place (allowed against a bumper); the robot never
+    heard that and drives on into the wall, a few millimetres away. At the next answer the
+    turn is written again, so the robot pushes for one tick at most."""
+    link.sim.place(Pose(link.sim.room.width - link.sim.RADIUS_M - 0.004, 1.5, 0.0))
+    roomba = link.roomba(sensing="query").open()
+    try:
+        roomba.drive_straight(100)  # heard: the robot drives at the wall
+        link.sim.set_unresponsive(True)
+        roomba.turn_in_place(50)  # lost, an instant later
+        link.sim.set_unresponsive(False)
+        link.clock.advance(TICK_S)
+        roomba.poll()
+        assert link.sim.bump_onsets, "the robot never reached the wall"
+        assert link.sim.wheel_velocities == (-50, 50)  # turning, as the driver meant
+        assert link.clock.now() - link.sim.bump_onsets[0] <= TICK_S
+    finally:
+        roomba.close()
+
+
+def test_after_a_reconnect_nothing_drives_on_what_was_read_before(link: SimLink) -> None:
+    roomba = link.roomba(sensing="query", reconnect_backoff_s=(0.1, 0.1)).open()
+    try:
+        run(link, roomba, TICK_S, step=TICK_S)
+        link.sim.disconnect()
+        run(link, roomba, TICK_S, step=TICK_S)
+        assert roomba.link_state == "down"
+        link.sim.set_cliff("front_left")  # happened while the cable was out
+        link.sim.reconnect()
+        for _ in range(5):
+            link.clock.advance(TICK_S)
+            roomba.poll()
+            if roomba.link_state == "up":
+                break
+        assert roomba.link_state == "up"
+        state = roomba.state
+        assert state is not None and state.cliff_front_left  # asked at once, in the same poll
+        with pytest.raises(MotionRefused) as refused:
+            roomba.drive_straight(100)
+        assert refused.value.reason == "cliff"
+    finally:
+        roomba.close()
+
+
+def test_a_streaming_driver_back_from_a_cut_refuses_to_drive_until_a_new_frame(
+    link: SimLink,
+) -> None:
+    roomba = link.roomba(reconnect_backoff_s=(0.1, 0.1)).open()  # the stream, as on a robot
+    try:
+        run(link, roomba, TICK_S)
+        link.sim.disconnect()
+        run(link, roomba, 0.05)
+        link.sim.set_cliff("front_left")  # while the cable was out
+        link.sim.reconnect()
+        while roomba.link_state != "up":
+            link.clock.advance(0.001)
+            roomba.poll()
+        assert roomba.state is None  # the old frame is no news of the robot now
+        with pytest.raises(MotionRefused) as refused:
+            roomba.drive_straight(100)
+        assert refused.value.reason == "stale"
+        run(link, roomba, 0.05)  # frames again
+        state = roomba.state
+        assert state is not None and state.cliff_front_left
+    finally:
+        roomba.close()

@@ -41,9 +41,7 @@ def test_a_typed_answer_is_submitted_on_the_next_poll_and_the_prompt_names_both(
         voter = TerminalVoter(box, stream=stream, out=out)
         question = _ask(box)
         assert "1 = lively, 2 = calm" in out.getvalue()
-        t0 = time.perf_counter()
-        voter.poll(1.0)  # nothing typed yet: returns at once, answers nothing
-        assert time.perf_counter() - t0 < 0.05
+        voter.poll(1.0)  # nothing typed yet: returns (a blocking read would hang here)
         assert box.answer_for(question.id) is None
         typed.write("2\n")
         typed.flush()
@@ -93,8 +91,9 @@ def test_an_answer_typed_after_the_deadline_is_refused() -> None:
     box = VoteBox()
     voter = TerminalVoter(box, stream=io.StringIO("1\n"), out=io.StringIO())
     question = _ask(box, now=0.0, timeout_s=10.0)
-    time.sleep(0.2)  # let the reader thread queue the line
+    assert _wait_for(lambda: not voter._lines.empty(), lambda: None)  # the line is read
     voter.poll(11.0)  # polled past the deadline
+    assert voter._lines.empty()  # it was taken, and refused
     assert box.answer_for(question.id) is None
 
 

@@ -52,8 +52,9 @@ class StartupSignals:
         if self._installed:
             signal.signal(signal.SIGTERM, self._wait)
 
-    @staticmethod
-    def _raise(signo: int, frame: Any) -> None:
+    def _raise(self, signo: int, frame: Any) -> None:
+        # once: a second signal must not cut short the clean-up this one starts
+        signal.signal(signal.SIGTERM, self._wait)
         log.warning("signal %d while starting: stopping the robot and closing the store", signo)
         raise SystemExit(128 + signo)
 

@@ -60,14 +60,14 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     sources: list[object] = []
     if args.votes in ("terminal", "both"):
         sources.append(TerminalVoter(votebox))
+    web = None
     try:
         rt = Runtime.open(
             config, args.mode, state_dir=state, votebox=votebox, sources=sources, room=args.room
         )
     except (HardwareError, StoreError, MapMismatchError) as exc:
         raise UserError(str(exc)) from None
-    web = None
-    try:
+    try:  # (nothing that can be interrupted between the open and this try)
         if args.votes in ("buttons", "both"):
             rt.sources.append(RoombaButtonVoter(votebox, rt.robot.base))
         if config.web.enabled:

@@ -109,13 +109,13 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     world = SimWorld.from_config(config)
     from app.hardware import HardwareError
 
+    web_on = args.web if args.web is not None else config.web.enabled is not False
+    web = None
     try:
         rt = Runtime.open(config, args.mode, state_dir=state, world=world)
     except (StoreError, MapMismatchError, BehaviorTableError, HardwareError) as exc:
         raise UserError(str(exc)) from None
-    web_on = args.web if args.web is not None else config.web.enabled is not False
-    web = None
-    try:
+    try:  # (nothing that can be interrupted between the open and this try)
         if args.pace is not None and not args.pace > 0:
             raise UserError(f"--pace must be > 0, got {args.pace}")
         if web_on:

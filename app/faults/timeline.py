@@ -62,9 +62,15 @@ def bump_stops(sim: Any, start: float, end: float) -> list[Stop]:
 def commanded_at(sim: Any, t: float) -> tuple[int, int]:
     """The (left, right) wheel speeds of the last drive command the robot took before ``t``
     (a stop of the robot's own, e.g. Start or a cliff in Safe mode, counts as (0, 0))."""
+    log = sim.command_log
+    if getattr(log, "dropped", 0) and log and log[0].time > t:
+        raise ValueError(
+            f"the simulator's command log no longer reaches back to t = {t:.3f} s "
+            f"({log.dropped} older commands were dropped; it starts at {log[0].time:.3f} s)"
+        )
     speeds = (0, 0)
     at = -1.0
-    for rec in sim.command_log:
+    for rec in log:
         if rec.time > t:
             break
         if rec.accepted and len(rec.args) == 4 and rec.opcode in (oi.DRIVE_DIRECT, oi.DRIVE):

@@ -263,6 +263,14 @@ def build_robot(
         )
     world = room if room is not None else room_from_label(config.robot.sim.room)
     robot_cfg = config.robot
+    sensing = robot_cfg.sensing
+    if sensing == "auto":
+        sensing = "query" if clock.is_virtual else "stream"
+    elif sensing == "query" and not clock.is_virtual:
+        raise ValueError(
+            "robot.sensing = 'query' reads the sensors once per tick, which only a simulation "
+            "on a virtual clock does; use 'stream' (or 'auto') on a real clock"
+        )
 
     sim: SimHandles | None = None
     if simulated:
@@ -276,14 +284,6 @@ def build_robot(
         sim = SimHandles(sim_roomba, world, SimScene(), url, name)
     else:
         url = robot_cfg.port
-    sensing = robot_cfg.sensing
-    if sensing == "auto":
-        sensing = "query" if clock.is_virtual else "stream"
-    elif sensing == "query" and not clock.is_virtual:
-        raise ValueError(
-            "robot.sensing = 'query' reads the sensors once per tick, which only a simulation "
-            "on a virtual clock does; use 'stream' (or 'auto') on a real clock"
-        )
     base = Roomba(
         url,
         clock=clock,

@@ -451,7 +451,6 @@ class Roomba:
         self.baudrate = baudrate
         self.speed_limit_mm_s = speed_limit_mm_s
         self.stale_limit_s = stale_limit_s
-        self._last_stop_sent = -math.inf
         self.command_timeout_s = command_timeout_s
         self.stream_packets = packets
         self.brc_wake = brc_wake
@@ -646,7 +645,8 @@ class Roomba:
             now = self.clock.now()
             if self._link_state != "up":
                 self._maybe_reconnect(now)
-                return 0
+                if self._link_state != "up":
+                    return 0  # (back up: read at once, a polled driver asks at once)
             if self.threaded:
                 self._watchdog(now)
                 return 0
@@ -680,8 +680,10 @@ class Roomba:
         parser = self._parser
         assert isinstance(parser, oi.QueryParser)
         if self._queries_out == 0:
-            if data or parser.buffered:
-                parser.feed_values(data, expected=0)
+            if data:  # nobody's answer, however short: never kept to be read with the next
+                parser.stats.skipped_bytes += len(data)
+            if parser.buffered:
+                parser.discard()
             return []
         batch = parser.feed_values(data, expected=self._queries_out) if data else []
         self._queries_out -= len(batch)
@@ -752,13 +754,17 @@ class Roomba:
                             self._angle_deg += (
                                 (dr - dl) * oi.MM_PER_COUNT / oi.WHEEL_BASE_MM * 57.29577951308232
                             )
-                    if requested is not None and self._commanded == (0, 0):
-                        self._check_runaway(values, requested, now)
                     hazard = None
                     if values[i_bumps] & 15 or values[c0] or values[c1] or values[c2] or values[c3]:
                         hazard = layout.hazard(values)
                     previous = self._previous = values
                     self._previous_hazard = hazard
+                if requested is not None and now - self._last_drive_write >= RUNAWAY_GRACE_S:
+                    # what the robot says it runs (41 is the right wheel) against the command
+                    # in force: one it never heard is put right before the hazard check below
+                    reported = (values[requested[1]], values[requested[0]])
+                    if reported != self._commanded:
+                        self._check_drift(reported, now)
                 if hazard is not None:
                     left, right = self._commanded
                     if not motion_allowed(left, right, hazard):
@@ -776,29 +782,37 @@ class Roomba:
         self._watchdog(now)
         return len(batch)
 
-    def _check_runaway(
-        self, values: tuple[int, ...], requested: tuple[int, int], now: float
-    ) -> None:
-        """The robot reports wheel speeds it was told while we want it still: stop it again.
+    def _check_drift(self, reported: tuple[int, int], now: float) -> None:
+        """The robot reports wheel speeds (packets 41/42) other than the command in force.
 
-        This catches a stop the robot never heard (sent while it was mute, or lost on the
-        wire) as soon as it answers again: its frames still carry the old requested velocity
-        (packets 41/42). Frames already on their way when a stop was sent may show the old
-        speed for a few more frames, so nothing is done within ``RUNAWAY_GRACE_S`` of the last
-        stop; after that the stop is sent again and recorded as a ``runaway-stop``.
+        A command the robot never heard (sent while it was mute, lost or garbled on the
+        wire) shows here as soon as it answers again. Frames or answers already on their way
+        when a command was written may show the old speeds for a while, so the caller only
+        asks ``RUNAWAY_GRACE_S`` after the last write. A robot that should stand is stopped
+        again and that is recorded as a ``runaway-stop``; any other command is written again
+        (an identical command is otherwise repeated only every ``RESEND_SAME_S``).
         """
-        if not (values[requested[0]] or values[requested[1]]):
+        left, right = self._commanded
+        if (left, right) == (0, 0):
+            self._materialise(now)
+            self._send_stop()
+            self._emit(
+                now,
+                "runaway-stop",
+                f"robot reports {reported[0]}/{reported[1]} mm/s while it should stand; "
+                "stop sent again",
+            )
             return
-        if now - self._last_stop_sent < RUNAWAY_GRACE_S:
-            return
-        state = self._materialise(now)
-        self._send_stop()
-        self._emit(
-            now,
-            "runaway-stop",
-            f"robot reports {state.requested_left_mm_s}/{state.requested_right_mm_s} mm/s "
-            "while it should stand; stop sent again",
+        log.warning(
+            "base: robot reports %d/%d mm/s, not the %d/%d commanded; sending it again",
+            reported[0],
+            reported[1],
+            left,
+            right,
         )
+        self._last_drive_write = now
+        with contextlib.suppress(MotionRefused):
+            self._write(oi.drive_direct(left, right))
 
     def _materialise(self, now: float) -> SensorState:
         """Make :attr:`state` the latest frame's (a no-op when it already is)."""
@@ -875,6 +889,10 @@ class Roomba:
         self._link_state = "up"
         self._reconnects += 1
         self._last_frame_time = now
+        # what was read before the link went down is no news of the robot now: nothing may
+        # drive on it (the guard holds, drive commands are refused) until a frame comes
+        self._state = None
+        self._state_values = None
         log.warning("base: serial link to %s is back (reconnect #%d)", self.url, self._reconnects)
         self._emit(now, "link-up", f"reconnect #{self._reconnects}")
 
@@ -934,7 +952,8 @@ class Roomba:
 
     @property
     def commanded(self) -> tuple[int, int]:
-        """The wheel speeds last sent, (left, right) mm/s ((0, 0) after any stop)."""
+        """The command in force, (left, right) mm/s ((0, 0) after any stop); an unchanged
+        command is written again only every :data:`RESEND_SAME_S`."""
         with self._lock:
             return self._commanded
 
@@ -1039,13 +1058,13 @@ class Roomba:
             self._commanded = (0, 0)
             self._last_command_time = self.clock.now()
             if self._opened and self._link_state == "up":
-                self._last_stop_sent = self._last_drive_write = self.clock.now()
+                self._last_drive_write = self.clock.now()
                 with contextlib.suppress(MotionRefused):
                     self._write(oi.drive_direct(0, 0))
 
     def _send_stop(self) -> None:
         self._commanded = (0, 0)
-        self._last_stop_sent = self._last_drive_write = self.clock.now()
+        self._last_drive_write = self.clock.now()
         with contextlib.suppress(MotionRefused):
             self._write(oi.drive_direct(0, 0))
 
