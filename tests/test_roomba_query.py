@@ -195,24 +195,25 @@ def test_junk_never_becomes_an_answer(polled: tuple[SimLink, Roomba]) -> None:
     assert link.sim.moving and roomba.events == ()
 
 
-def test_a_torn_answer_is_forgotten_and_asked_again() -> None:
-    """An answer that stops half way (a cable pulled and put back) must not shift later ones."""
-    made = make_link()
-    try:
-        roomba = made.roomba(sensing="query").open()
-        roomba.turn_in_place(100)
-        run(made, roomba, TICK_S, step=TICK_S)
-        made.sim.inject_junk(b"\x00" * 10)  # ten bytes, as if the start of an answer
-        made.clock.advance(TICK_S)
-        roomba.poll()
-        for _ in range(5):
-            made.clock.advance(TICK_S)
-            assert roomba.poll() == 1
-            state = roomba.state
-            assert state is not None and state.oi_mode == oi.MODE_SAFE
-        roomba.close()
-    finally:
-        unregister_sim(made.name)
+def test_a_torn_answer_is_forgotten_and_asked_again(polled: tuple[SimLink, Roomba]) -> None:
+    """A query goes unanswered, then ten bytes come that look like the start of its answer:
+    at the next poll the query is given up with them, asked again, and read in step."""
+    link, roomba = polled
+    roomba.turn_in_place(100)
+    run(link, roomba, TICK_S, step=TICK_S)
+    link.sim.set_unresponsive(True)
+    link.clock.advance(TICK_S)
+    assert roomba.poll() == 0  # asked; no answer
+    link.sim.set_unresponsive(False)
+    link.sim.inject_junk(bytes(10))  # the torn start of "its" answer
+    skipped = roomba.parser_stats.skipped_bytes
+    for _ in range(5):
+        link.clock.advance(TICK_S)
+        assert roomba.poll() == 1
+        state = roomba.state
+        assert state is not None and state.oi_mode == oi.MODE_SAFE
+    assert roomba.parser_stats.skipped_bytes - skipped == 10
+    assert "safe-mode-lost" not in [e.kind for e in roomba.events]
 
 
 def test_query_mode_needs_a_polled_driver(link: SimLink) -> None:
