@@ -273,6 +273,11 @@ class PersonConfig:
     scale_factor: float = field(default=1.1, metadata=_opt(_in_range(1.01, 2.0)))
     #: The average face width the distance estimate assumes, metres.
     face_width_m: float = field(default=0.16, metadata=_opt(_positive))
+    #: After a look that found nobody, a frame that looks the same (see change_threshold) is
+    #: answered "nobody" without a search for up to this long; 0 searches every look.
+    recheck_s: float = field(default=5.0, metadata=_opt(_non_negative))
+    #: Mean grey-level difference (0..255) of a 32x24 thumbnail that counts as a change.
+    change_threshold: float = field(default=3.0, metadata=_opt(_in_range(0.01, 255.0)))
 
 
 @dataclass(frozen=True)

@@ -141,6 +141,8 @@ def test_threaded_update_never_waits_for_the_look() -> None:
         ({"scale_factor": 1.0}, r"scale_factor must be in \(1, 2\]"),
         ({"min_interval_s": -1}, "min_interval_s must be >= 0"),
         ({"hfov_deg": 0.0}, "hfov_deg must be in 1..179"),
+        ({"recheck_s": -1.0}, "recheck_s must be >= 0"),
+        ({"change_threshold": 0.0}, "change_threshold must be > 0"),
     ],
 )
 def test_bad_settings_are_refused(kwargs: dict[str, float], message: str) -> None:
@@ -160,3 +162,63 @@ def test_bearing_sign_convention(detector: HaarPersonDetector) -> None:
     frame[20 : 20 + photo.shape[0], 40 : 40 + photo.shape[1]] = photo
     face = detector.detect(frame).nearest
     assert face is not None and face.bearing_rad > math.radians(10)
+
+
+def _watch(detector: HaarPersonDetector, camera: SimCamera, clock: VirtualClock, seconds: float,
+           every: float = 0.5) -> list[bool]:  # fmt: skip
+    """Look every ``every`` seconds for ``seconds``; whether each look saw someone."""
+    seen = []
+    end = clock.now() + seconds
+    while clock.now() < end - 1e-9:
+        seen.append(detector.update(camera.read()).present)
+        clock.advance(every)
+    return seen
+
+
+def test_an_unchanged_empty_scene_is_searched_only_every_recheck_seconds() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=2)  # sensor noise on: no two frames alike
+    detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=5.0)
+    seen = _watch(detector, camera, clock, 20.0)
+    assert len(seen) == 40 and not any(seen)
+    assert detector.looks == 4  # at 0, 5, 10 and 15 s: the rest were the same empty room
+    assert detector.unchanged == 36
+
+
+def test_someone_who_sits_down_is_found_at_the_next_look_not_the_next_recheck() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=3)
+    detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=30.0)
+    assert not any(_watch(detector, camera, clock, 3.0))
+    looks = detector.looks
+    for distance, bearing in ((1.0, 0.0), (1.5, -0.3), (2.0, 0.3)):
+        camera.scene.person = PersonView(distance, bearing)
+        assert detector.update(camera.read()).present, (distance, bearing)
+        camera.scene.person = None
+        clock.advance(0.5)
+        detector.update(camera.read())  # they left: a changed scene again, searched
+        clock.advance(0.5)
+    assert detector.looks == looks + 6
+
+
+def test_a_changed_scene_and_a_present_person_are_always_searched() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=4)
+    detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=60.0)
+    detector.update(camera.read())
+    clock.advance(0.5)
+    camera.room = PAPER_ROOMS["2x3"]  # another wall colour: the robot turned, say
+    detector.update(camera.read())
+    assert detector.looks == 2
+    clock.advance(0.5)
+    camera.scene.person = PersonView(1.2)
+    seen = _watch(detector, camera, clock, 5.0)
+    assert all(seen) and detector.looks == 2 + len(seen)  # a found face is never reused
+
+
+def test_recheck_zero_searches_every_look() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=5)
+    detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=0.0)
+    _watch(detector, camera, clock, 5.0)
+    assert detector.looks == 10 and detector.unchanged == 0

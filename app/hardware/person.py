@@ -11,6 +11,16 @@ at most once per ``min_interval_s`` and returns the cached :class:`Detection` in
 waits, and with ``threaded=False`` (simulation, a virtual clock) it runs inline so runs are
 reproducible.
 
+While nobody is there, most looks see the same empty scene, and a look at an unchanged scene
+can only say "nobody" again. So after a look that found no one, ``update`` first compares a
+32 x 24 grey thumbnail of the new frame with the one of that look (about 0.1 ms): when the
+mean difference is below ``change_threshold`` grey levels, and the last real look is less
+than ``recheck_s`` old, the answer is "nobody" without the search. Anything that changes the
+picture (someone sitting down, the robot turning, the lights) brings a real look at once, a
+found face is never reused, and a real look comes at least every ``recheck_s`` regardless.
+On the Pi this takes the waiting robot from two face searches a second to one every few
+seconds; ``recheck_s = 0`` turns it off.
+
 The distance comes from a pinhole camera: an average face (``face_width_m`` wide) that shows
 ``w`` pixels wide is ``focal_px * face_width_m / w`` metres away.
 """
@@ -85,6 +95,8 @@ class HaarPersonDetector:
         min_face_px: int = 24,
         threaded: bool = False,
         cascade: str | None = None,
+        recheck_s: float = 5.0,
+        change_threshold: float = 3.0,
     ) -> None:
         if frame_width < 64:
             raise ValueError(f"frame_width must be >= 64 px, got {frame_width}")
@@ -96,6 +108,10 @@ class HaarPersonDetector:
             raise ValueError(f"scale_factor must be in (1, 2], got {scale_factor}")
         if face_width_m <= 0:
             raise ValueError(f"face_width_m must be > 0, got {face_width_m}")
+        if recheck_s < 0:
+            raise ValueError(f"recheck_s must be >= 0, got {recheck_s}")
+        if change_threshold <= 0:
+            raise ValueError(f"change_threshold must be > 0, got {change_threshold}")
         focal_length_px(frame_width, hfov_deg)  # validates hfov_deg
         self._cascade = _load_cascade(cascade)
         self._clock = clock if clock is not None else MonotonicClock()
@@ -107,6 +123,12 @@ class HaarPersonDetector:
         self.face_width_m = face_width_m
         self.min_face_px = min_face_px
         self.threaded = threaded
+        self.recheck_s = recheck_s
+        self.change_threshold = change_threshold
+        #: Looks answered "nobody" from an unchanged scene, without the search.
+        self.unchanged = 0
+        # the thumbnail and time of the last real look that found nobody (None: none such)
+        self._empty_scene: tuple[np.ndarray, float] | None = None
         self._last = Detection(time=-math.inf)
         self._last_start = -math.inf
         #: How many looks were actually run (not served from the cache).
@@ -170,9 +192,16 @@ class HaarPersonDetector:
         now = self._clock.now()
         if frame is None or now - self._last_start < self.min_interval_s:
             return self._last
+        thumb = self._thumbnail(frame) if self.recheck_s > 0 else None
+        if thumb is not None and self._still_empty(thumb, now):
+            self._last_start = now
+            self.unchanged += 1
+            self._last = Detection(time=now)
+            return self._last
         if not self.threaded:
             self._last_start = now
             self._last = self.detect(frame, now)
+            self._remember(thumb, self._last, now)
             return self._last
         with self._lock:
             if self._busy or self._closed:
@@ -203,9 +232,29 @@ class HaarPersonDetector:
             except Exception:
                 log.exception("person detector: a look failed")
                 result = self._last
+            thumb = self._thumbnail(frame) if self.recheck_s > 0 else None
             with self._lock:
                 self._last = result
+                self._remember(thumb, result, when)
                 self._busy = False
+
+    @staticmethod
+    def _thumbnail(frame: Frame) -> np.ndarray:
+        """A 32 x 24 grey picture of the frame (area-averaged, so sensor noise averages out)."""
+        import cv2
+
+        small = cv2.resize(frame, (32, 24), interpolation=cv2.INTER_AREA)
+        return np.asarray(cv2.cvtColor(small, cv2.COLOR_BGR2GRAY), dtype=np.float32)
+
+    def _still_empty(self, thumb: np.ndarray, now: float) -> bool:
+        """Whether the last real look found nobody, recently, in a scene that looks the same."""
+        empty = self._empty_scene
+        if empty is None or now - empty[1] >= self.recheck_s:
+            return False
+        return float(np.mean(np.abs(thumb - empty[0]))) < self.change_threshold
+
+    def _remember(self, thumb: np.ndarray | None, result: Detection, when: float) -> None:
+        self._empty_scene = None if thumb is None or result.faces else (thumb, when)
 
     @property
     def busy(self) -> bool:

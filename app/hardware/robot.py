@@ -371,6 +371,8 @@ def _build_person(config: Config, clock: Clock, hfov_deg: float) -> PersonDetect
         hfov_deg=hfov_deg,
         face_width_m=cfg.face_width_m,
         threaded=not clock.is_virtual,
+        recheck_s=cfg.recheck_s,
+        change_threshold=cfg.change_threshold,
     )
 
 
