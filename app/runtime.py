@@ -170,10 +170,11 @@ class _TransitionRecorder:
         self.out = out
         self.count = 0
 
-    def record(self, tick: int, now: float) -> None:
+    def record(self, tick: int, now: float) -> bool:
+        """Log the status changes of this tick; whether there were any."""
         nodes, last = self.nodes, self.last
         if [n.status for n in nodes] == last:  # most ticks change nothing
-            return
+            return False
         for i, node in enumerate(nodes):
             status = node.status
             if status is not last[i]:
@@ -182,6 +183,7 @@ class _TransitionRecorder:
                     self.out.write(t.to_json() + "\n")
                 last[i] = status
                 self.count += 1
+        return True
 
     def close(self) -> None:
         if self.out is not None:
@@ -405,8 +407,8 @@ class Runtime:
         self._watchdog.feed()  # only a loop that keeps ticking keeps the service alive
         self.ticks += 1
         now = self.clock.now()
-        self._recorder.record(self.ticks, now)
-        self._publish_tree(now)
+        if self._recorder.record(self.ticks, now):  # (the tip can only move with a status)
+            self._publish_tree(now)
         self._pass_time()
         self.robot.poll()
         now = self.clock.now()
@@ -558,7 +560,7 @@ class Runtime:
             return
         self._closed = True
         systemd.stopping()
-        steps: list[tuple[str, Callable[[], None]]] = [
+        steps: list[tuple[str, Callable[[], object]]] = [
             ("tree", lambda: self.root.stop(Status.INVALID)),
             ("transitions", lambda: self._recorder.record(self.ticks, self.clock.now())),
             ("tree shutdown", self.tree.shutdown),

@@ -149,8 +149,9 @@ class TimeOfDrive:
             return None
         if state.bumped:
             return "bump"
-        if any(state.light_bump_signals[i] >= self.close_signal for i in _FRONT):
-            return "close"
+        signals, close = state.light_bump_signals, self.close_signal
+        if signals[1] >= close or signals[2] >= close or signals[3] >= close or signals[4] >= close:
+            return "close"  # (the four front sensors, _FRONT; unrolled: this runs every tick)
         return None
 
     def _drive(self, now: float) -> None:
