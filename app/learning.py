@@ -346,6 +346,7 @@ class PaperStrategy(_PosteriorProbBest):
     def best(self, wins: npt.ArrayLike, votes: npt.ArrayLike) -> int | None:
         return empirical_best(wins, votes)
 
+
 # --------------------------------------------------------------------------------------------
 # Thompson sampling
 
@@ -388,6 +389,7 @@ class ThompsonStrategy(_PosteriorProbBest):
         mean = a / (a + b)
         return int(np.flatnonzero(mean >= float(np.max(mean)) - _TOLERANCE)[0])
 
+
 # --------------------------------------------------------------------------------------------
 # Uniform (data collection)
 
@@ -413,6 +415,7 @@ class UniformStrategy(_PosteriorProbBest):
 
     def best(self, wins: npt.ArrayLike, votes: npt.ArrayLike) -> int | None:
         return empirical_best(wins, votes)
+
 
 # --------------------------------------------------------------------------------------------
 # Registry

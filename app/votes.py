@@ -27,7 +27,7 @@ class VoteRefused(Exception):
 
 @dataclass(frozen=True)
 class Question:
-    """"Which fitted the room better: the first or the second?" about two behaviours."""
+    """ "Which fitted the room better: the first or the second?" about two behaviours."""
 
     id: str
     node: tuple[int, int]

@@ -43,8 +43,20 @@ def test_simulate_serves_the_pages_while_it_runs_and_stops_them_after(
         return status
 
     monkeypatch.setattr(Runtime, "step", step_and_look)
-    code = main(["simulate", "--config", web_config, "--minutes", "0.5", "--quiet",
-                 "--state", str(tmp_path / "s"), "--seed", "4"])
+    code = main(
+        [
+            "simulate",
+            "--config",
+            web_config,
+            "--minutes",
+            "0.5",
+            "--quiet",
+            "--state",
+            str(tmp_path / "s"),
+            "--seed",
+            "4",
+        ]
+    )
     assert code == 0
     assert seen["state"]["voting"] is True
     assert seen["state"]["latest"]["tree"]["data"]["mode"] == "train"
@@ -53,16 +65,46 @@ def test_simulate_serves_the_pages_while_it_runs_and_stops_them_after(
 
 
 def test_no_web_serves_nothing(tmp_path, web_config, capsys):
-    assert main(["simulate", "--config", web_config, "--minutes", "0.2", "--quiet", "--no-web",
-                 "--state", str(tmp_path / "s")]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--config",
+                web_config,
+                "--minutes",
+                "0.2",
+                "--quiet",
+                "--no-web",
+                "--state",
+                str(tmp_path / "s"),
+            ]
+        )
+        == 0
+    )
     assert "web pages" not in capsys.readouterr().err
 
 
 def test_pace_holds_the_simulation_to_the_asked_speed(tmp_path, web_config, capsys):
     start = time.monotonic()
     # 6 simulated seconds at 20x real time: at least 0.3 s of wall time
-    assert main(["simulate", "--config", web_config, "--minutes", "0.1", "--quiet", "--no-web",
-                 "--pace", "20", "--state", str(tmp_path / "s")]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--config",
+                web_config,
+                "--minutes",
+                "0.1",
+                "--quiet",
+                "--no-web",
+                "--pace",
+                "20",
+                "--state",
+                str(tmp_path / "s"),
+            ]
+        )
+        == 0
+    )
     assert time.monotonic() - start >= 0.3
     assert main(["simulate", "--pace", "0", "--no-web", "--state", str(tmp_path / "t")]) == 2
     assert "--pace must be > 0" in capsys.readouterr().err
@@ -118,8 +160,22 @@ def test_a_seeded_simulation_replays_exactly(tmp_path, capsys):
 
     def run(name: str) -> list[tuple]:
         state = tmp_path / name
-        assert main(["simulate", "--minutes", "3", "--quiet", "--no-web", "--seed", "7",
-                     "--state", str(state)]) == 0
+        assert (
+            main(
+                [
+                    "simulate",
+                    "--minutes",
+                    "3",
+                    "--quiet",
+                    "--no-web",
+                    "--seed",
+                    "7",
+                    "--state",
+                    str(state),
+                ]
+            )
+            == 0
+        )
         with Store.open(store_path(state), readonly=True) as store:
             return [(m.vector, m.node) for m in store.measurements()] + [
                 (i.node, i.shown, i.winner) for i in store.interactions()

@@ -106,9 +106,7 @@ def simulation_config(seed: int, *, people: int = 3) -> Any:
 
     args = argparse.Namespace(room=None, seed=seed, people=people, minutes=None, strategy=None)
     config = from_args(Config(), args)
-    return dataclasses.replace(
-        config, robot=dataclasses.replace(config.robot, sensing="stream")
-    )
+    return dataclasses.replace(config, robot=dataclasses.replace(config.robot, sensing="stream"))
 
 
 @contextlib.contextmanager
