@@ -453,9 +453,10 @@ class _Runner:
 def _seed_samplers(rt: Any, seed: int) -> None:
     """Seed the samplers' own random generators, so a seed replays the whole experiment.
 
-    The built-in time-of-drive sampler draws its driving directions from a ``random.Random``
-    it makes unseeded (its hook passes no seed); until plugins take a seed from the config,
-    the experiment reseeds any sampler's ``_rng`` that is a ``random.Random``.
+    Samplers seed themselves once per runtime (time of drive from ``[runtime] seed``), and
+    every session of the experiment opens a runtime with the same config: without this, each
+    room's drives would repeat the same random directions. So each session reseeds any
+    sampler's ``_rng`` that is a ``random.Random`` from the session's own seed.
     """
     for attribute in rt.services.attributes:
         rng = getattr(attribute.sampler, "_rng", None)
