@@ -7,7 +7,9 @@ frame; the driver parses every byte, builds a :class:`~app.hardware.roomba.Senso
 runs its safety checks on it. This script measures that path alone, the way the runtime
 drives it (``poll()`` every 100 ms of virtual time), standing still and driving around the
 paper's 6x5 m room (forward until the bumper refuses, then turning in place, so walls are hit
-now and then), and prints x real time and µs per stream frame.
+now and then), and prints x real time and µs per poll, for each way the driver can read the
+sensors: ``stream`` (a frame every 15 ms, what a real robot sends) and ``query`` (one Query List
+per poll, what a simulation on a virtual clock uses).
 
 Run: ``.venv/bin/python bench/sim_link.py`` (``--profile`` adds a cProfile listing).
 """
@@ -41,29 +43,33 @@ class LinkBench:
     """One run: virtual seconds simulated, wall seconds taken, frames through the link."""
 
     label: str
+    sensing: str
     virtual_s: float
     wall_s: float
     frames: int
     bump_stops: int
+    polls: int
 
     @property
     def x_real_time(self) -> float:
         return self.virtual_s / self.wall_s
 
     @property
-    def us_per_frame(self) -> float:
-        return 1e6 * self.wall_s / max(self.frames, 1)
+    def us_per_poll(self) -> float:
+        return 1e6 * self.wall_s / max(self.polls, 1)
 
 
-def measure(seconds: float, moving: bool, seed: int = 1, room: str = "6x5") -> LinkBench:
+def measure(
+    seconds: float, moving: bool, seed: int = 1, room: str = "6x5", sensing: str = "stream"
+) -> LinkBench:
     """Simulate ``seconds`` of robot time, standing or driving; time it with the wall clock."""
     clock = VirtualClock()
     sim = SimRoomba(PAPER_ROOMS[room], clock, seed=seed)
     name = f"bench{next(_names)}"
-    roomba = Roomba(register_sim(name, sim), clock=clock, threaded=False)
+    roomba = Roomba(register_sim(name, sim), clock=clock, threaded=False, sensing=sensing)
     try:
         roomba.open()
-        frames_before = sim.frames_sent
+        frames_before = roomba.parser_stats.frames
         ticks = round(seconds / TICK_S)
         start = time.perf_counter()
         for _ in range(ticks):
@@ -75,12 +81,13 @@ def measure(seconds: float, moving: bool, seed: int = 1, room: str = "6x5") -> L
             clock.advance(TICK_S)
             roomba.poll()
         wall = time.perf_counter() - start
-        frames = sim.frames_sent - frames_before
+        frames = roomba.parser_stats.frames - frames_before
         stops = sum(1 for e in roomba.events if e.kind == "bump-stop")
     finally:
         roomba.close()
         unregister_sim(name)
-    return LinkBench("driving" if moving else "standing", ticks * TICK_S, wall, frames, stops)
+    label = "driving" if moving else "standing"
+    return LinkBench(label, sensing, ticks * TICK_S, wall, frames, stops, ticks)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,19 +97,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", action="store_true", help="cProfile one driving run")
     args = parser.parse_args(argv)
     print(f"sim:// base, poll every {TICK_S * 1000:.0f} ms, {args.seconds:g} s of robot time")
-    print(f"{'case':<10}{'x real time':>13}{'µs/frame':>10}{'frames':>8}{'bump stops':>12}")
-    for moving in (False, True):
-        best = min(
-            (measure(args.seconds, moving) for _ in range(max(1, args.rounds))),
-            key=lambda r: r.wall_s,
-        )
-        print(
-            f"{best.label:<10}{best.x_real_time:>12.0f}x{best.us_per_frame:>10.1f}"
-            f"{best.frames:>8}{best.bump_stops:>12}"
-        )
+    print(
+        f"{'sensing':<9}{'case':<10}{'x real time':>13}{'µs/poll':>9}{'frames':>8}"
+        f"{'bump stops':>12}"
+    )
+    for sensing in ("stream", "query"):
+        for moving in (False, True):
+            best = min(
+                (
+                    measure(args.seconds, moving, sensing=sensing)
+                    for _ in range(max(1, args.rounds))
+                ),
+                key=lambda r: r.wall_s,
+            )
+            print(
+                f"{sensing:<9}{best.label:<10}{best.x_real_time:>12.0f}x{best.us_per_poll:>9.1f}"
+                f"{best.frames:>8}{best.bump_stops:>12}"
+            )
     if args.profile:
         profiler = cProfile.Profile()
-        profiler.runcall(measure, args.seconds, True)
+        profiler.runcall(measure, args.seconds, True, sensing="query")
         pstats.Stats(profiler, stream=sys.stdout).sort_stats("tottime").print_stats(25)
     return 0
 
