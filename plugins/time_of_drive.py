@@ -30,8 +30,6 @@ log = logging.getLogger(__name__)
 #: Light-bump signal (0..4095) of a sensor facing ahead above which "close" is true
 #: (about 8 cm from the bumper on the simulated robot; reflectance, so it depends on the wall).
 CLOSE_SIGNAL = 800
-#: Indices of the sensors facing ahead (front left .. front right) in ``light_bump_signals``.
-_FRONT = (1, 2, 3, 4)
 
 
 class RunFailed(RuntimeError):
@@ -151,7 +149,7 @@ class TimeOfDrive:
             return "bump"
         signals, close = state.light_bump_signals, self.close_signal
         if signals[1] >= close or signals[2] >= close or signals[3] >= close or signals[4] >= close:
-            return "close"  # (the four front sensors, _FRONT; unrolled: this runs every tick)
+            return "close"  # (indices 1-4: front left .. front right; unrolled, it runs every tick)
         return None
 
     def _drive(self, now: float) -> None:

@@ -983,9 +983,8 @@ class Roomba:
 
     @property
     def frame_age_s(self) -> float | None:
-        """Seconds since the last valid frame (None before the first)."""
-        with self._lock:
-            return None if self._state is None else self.clock.now() - self._last_frame_time
+        """Seconds since the last valid frame (None before the first, or since a reconnect)."""
+        return self.health()[2]
 
     # --- commands ----------------------------------------------------------------------
 

@@ -1162,17 +1162,6 @@ class SimRoomba:
             self._angle_deg -= reported
         return reported
 
-    def _sensor_values(self, ids: tuple[int, ...]) -> dict[int, int]:
-        """Current values of the single packets ``ids`` (resets 19/20 when they are read)."""
-        light = any(pid in _LIGHT_IDS for pid in ids)
-        source = dict(
-            zip(_SOURCE_IDS, self._steady_values() + self._moving_values(light), strict=True)
-        )
-        values: dict[int, int] = {}
-        for pid in ids:
-            values[pid] = self._read_odometer(pid) if pid in (19, 20) else source.get(pid, 0)
-        return values
-
     # --- commands ----------------------------------------------------------------------
 
     def _set_wheels(self, left: int, right: int) -> None:
