@@ -222,3 +222,76 @@ def test_recheck_zero_searches_every_look() -> None:
     detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=0.0)
     _watch(detector, camera, clock, 5.0)
     assert detector.looks == 10 and detector.unchanged == 0
+
+
+def test_a_person_who_stays_is_found_by_the_search_around_their_face() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=6)
+    detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=0.0)
+    camera.scene.person = PersonView(1.5, 0.2)
+    whole = detector.detect(camera.read()).nearest
+    assert whole is not None
+    seen = _watch(detector, camera, clock, 5.0)
+    assert all(seen) and detector.looks == len(seen)
+    assert detector.tracked == len(seen) - 1  # all but the first, which had nobody to track
+    tracked = detector.last.nearest
+    assert tracked is not None
+    assert tracked.distance_m == pytest.approx(whole.distance_m, rel=0.1)
+    assert tracked.bearing_rad == pytest.approx(whole.bearing_rad, abs=math.radians(2))
+
+
+def test_a_tracked_person_who_moved_is_found_by_the_whole_frame_search() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=7)
+    detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=0.0)
+    camera.scene.person = PersonView(1.5, 0.35)
+    assert detector.update(camera.read()).present
+    clock.advance(0.5)
+    camera.scene.person = PersonView(1.5, -0.35)  # the other side of the picture
+    face = detector.update(camera.read()).nearest
+    assert face is not None and face.bearing_rad < 0
+    assert detector.tracked == 0 and detector.looks == 2
+    clock.advance(0.5)
+    camera.scene.person = None
+    assert not detector.update(camera.read()).present  # nobody near the old face, nor anywhere
+    clock.advance(0.5)
+    camera.scene.person = PersonView(1.0, -0.35)  # back, nearer: too big for the old face's size
+    assert detector.update(camera.read()).present and detector.tracked == 0
+
+
+def test_tracking_off_searches_the_whole_frame_every_look() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=8)
+    camera.scene.person = PersonView(1.2)
+    detector = HaarPersonDetector(clock=clock, frame_width=400, track=False)
+    assert all(_watch(detector, camera, clock, 3.0)) and detector.tracked == 0
+
+
+def test_the_search_around_a_face_sees_only_that_region() -> None:
+    clock = VirtualClock()
+    camera = SimCamera(PAPER_ROOMS["6x5"], clock, seed=9)
+    detector = HaarPersonDetector(clock=clock, frame_width=400)
+    camera.scene.person = PersonView(1.5, 0.35)
+    frame = camera.read()
+    face = detector.detect(frame).nearest
+    assert face is not None
+    box = (face.x, face.y, face.w, face.h)
+    near = detector.detect_near(frame, box).nearest
+    assert near is not None
+    assert (near.x, near.y, near.w, near.h) == pytest.approx(box, abs=max(3, face.w // 10))
+    far_corner = (frame.shape[1] - face.w - 1, frame.shape[0] - face.h - 1, face.w, face.h)
+    assert not detector.detect_near(frame, far_corner).present
+    twice_as_big = (face.x - face.w // 2, face.y - face.h // 2, 2 * face.w, 2 * face.h)
+    assert not detector.detect_near(frame, twice_as_big).present  # sizes 1.33..3x the face
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"track_margin": 0.0}, "track_margin must be in 0.05..5"),
+        ({"track_size_ratio": 1.0}, "track_size_ratio must be in 1.05..4"),
+    ],
+)
+def test_bad_tracking_settings_are_refused(kwargs: dict[str, float], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        HaarPersonDetector(**kwargs)  # type: ignore[arg-type]
