@@ -282,7 +282,7 @@ class PersonConfig:
     #: whole-frame search); the whole frame is searched when that region holds no face.
     track: bool = True
     #: How far the region around the tracked face reaches, in face sizes on each side.
-    track_margin: float = field(default=0.75, metadata=_opt(_in_range(0.05, 5.0)))
+    track_margin: float = field(default=1.0, metadata=_opt(_in_range(0.05, 5.0)))
     #: Faces from 1/ratio to ratio times the tracked face's size count as that person.
     track_size_ratio: float = field(default=1.5, metadata=_opt(_in_range(1.05, 4.0)))
 

@@ -72,6 +72,11 @@ def _load_cascade(path: str | None) -> Any:
     return cascade
 
 
+def _check_frame(frame: Frame) -> None:
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+        raise ValueError(f"expected an H x W x 3 uint8 BGR frame, got {frame.shape} {frame.dtype}")
+
+
 def _nested(inner: tuple[int, int, int, int], outer: tuple[int, int, int, int]) -> bool:
     """True when ``outer`` is a much larger box around ``inner``'s centre (a false positive
     the cascade sometimes fires on a head and shoulders around a face it also found)."""
@@ -106,7 +111,7 @@ class HaarPersonDetector:
         recheck_s: float = 5.0,
         change_threshold: float = 3.0,
         track: bool = True,
-        track_margin: float = 0.75,
+        track_margin: float = 1.0,
         track_size_ratio: float = 1.5,
     ) -> None:
         if frame_width < 64:
@@ -170,9 +175,10 @@ class HaarPersonDetector:
     def detect(self, frame: Frame, now: float | None = None) -> Detection:
         """Look for faces in the whole of ``frame`` now (no rate limit, always inline)."""
         when = self._clock.now() if now is None else now
-        gray, scale = self._gray(frame)
+        _check_frame(frame)
+        scale = min(1.0, self.frame_width / frame.shape[1])
         found = self._cascade.detectMultiScale(
-            gray,
+            self._gray(frame, scale),
             scaleFactor=self.scale_factor,
             minNeighbors=self.min_neighbors,
             minSize=(self.min_face_px, self.min_face_px),
@@ -185,53 +191,57 @@ class HaarPersonDetector:
         """Look for a face of about ``box``'s size around ``box`` (frame pixels) only.
 
         The region is ``track_margin`` box sizes wider on each side; faces between
-        1/``track_size_ratio`` and ``track_size_ratio`` times the box's width count. An empty
-        result says nothing about the rest of the frame.
+        1/``track_size_ratio`` and ``track_size_ratio`` times the box's width count. Only the
+        region is shrunk and searched, so the cost follows its area, not the frame's. An
+        empty result says nothing about the rest of the frame.
         """
         when = self._clock.now() if now is None else now
-        gray, scale = self._gray(frame)
-        x, y, w, h = (v * scale for v in box)
-        rows, cols = gray.shape[:2]
-        x0, y0 = max(0, int(x - self.track_margin * w)), max(0, int(y - self.track_margin * h))
-        x1 = min(cols, math.ceil(x + w + self.track_margin * w))
-        y1 = min(rows, math.ceil(y + h + self.track_margin * h))
-        smallest = max(self.min_face_px, int(w / self.track_size_ratio))
-        largest = max(smallest + 1, math.ceil(w * self.track_size_ratio))
+        _check_frame(frame)
+        height, width = frame.shape[:2]
+        bx, by, bw, bh = box
+        scale = min(1.0, self.frame_width / width)
+        # the region's edges on whole shrunk pixels (a multiple of `step` frame pixels), so
+        # it is shrunk onto the same pixel grid as the whole frame and the cascade sees the
+        # same picture there as a whole-frame search would
+        step = width // math.gcd(width, self.frame_width) if scale < 1.0 else 1
+        reach_x, reach_y = self.track_margin * bw, self.track_margin * bh
+        x0 = max(0, int(bx - reach_x) // step * step)
+        y0 = max(0, int(by - reach_y) // step * step)
+        x1 = min(width, -(-math.ceil(bx + bw + reach_x) // step) * step)
+        y1 = min(height, -(-math.ceil(by + bh + reach_y) // step) * step)
+        smallest = max(self.min_face_px, int(bw * scale / self.track_size_ratio))
+        largest = max(smallest + 1, math.ceil(bw * scale * self.track_size_ratio))
         found: Any = ()
-        if x1 - x0 >= smallest and y1 - y0 >= smallest:
+        if min(x1 - x0, y1 - y0) * scale >= smallest:
             found = self._cascade.detectMultiScale(
-                gray[y0:y1, x0:x1],
+                self._gray(frame[y0:y1, x0:x1], scale),
                 scaleFactor=self.scale_factor,
                 minNeighbors=self.min_neighbors,
                 minSize=(smallest, smallest),
                 maxSize=(largest, largest),
             )
-        return Detection(time=when, faces=self._faces(found, scale, (x0, y0), frame.shape[1]))
+        return Detection(time=when, faces=self._faces(found, scale, (x0, y0), width))
 
-    def _gray(self, frame: Frame) -> tuple[np.ndarray, float]:
-        """The frame shrunk to ``frame_width`` and in grey, and the scale it was shrunk by."""
+    @staticmethod
+    def _gray(image: np.ndarray, scale: float) -> np.ndarray:
+        """``image`` shrunk by ``scale`` (area averaging) and in grey."""
         import cv2
 
-        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-            raise ValueError(
-                f"expected an H x W x 3 uint8 BGR frame, got {frame.shape} {frame.dtype}"
-            )
-        height, width = frame.shape[:2]
-        scale = min(1.0, self.frame_width / width)
-        small: np.ndarray = frame
         if scale < 1.0:
-            size = (self.frame_width, max(1, round(height * scale)))
-            small = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-        return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY), scale
+            rows, cols = image.shape[:2]
+            size = (max(1, round(cols * scale)), max(1, round(rows * scale)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
 
     def _faces(
         self, found: Any, scale: float, offset: tuple[int, int], width: int
     ) -> tuple[FaceBox, ...]:
-        """The cascade's boxes (in the shrunk image, ``offset`` from its corner) as faces in
-        frame pixels with distance and bearing, nearest first, boxes around boxes dropped."""
+        """The cascade's boxes (in an image shrunk by ``scale`` whose corner is ``offset`` frame
+        pixels in) as faces in frame pixels with distance and bearing, nearest first, boxes
+        around boxes dropped."""
         ox, oy = offset
         boxes = [
-            (round((x + ox) / scale), round((y + oy) / scale), round(w / scale), round(h / scale))
+            (round(x / scale) + ox, round(y / scale) + oy, round(w / scale), round(h / scale))
             for x, y, w, h in (tuple(int(v) for v in b) for b in found)
         ]
         boxes = [b for b in boxes if not any(_nested(o, b) for o in boxes if o is not b)]
