@@ -278,13 +278,6 @@ class PersonConfig:
     recheck_s: float = field(default=5.0, metadata=_opt(_non_negative))
     #: Mean grey-level difference (0..255) of a 32x24 thumbnail that counts as a change.
     change_threshold: float = field(default=3.0, metadata=_opt(_in_range(0.01, 255.0)))
-    #: While someone is there, search around their last face first (a fifth to a tenth of a
-    #: whole-frame search); the whole frame is searched when that region holds no face.
-    track: bool = True
-    #: How far the region around the tracked face reaches, in face sizes on each side.
-    track_margin: float = field(default=1.0, metadata=_opt(_in_range(0.05, 5.0)))
-    #: Faces from 1/ratio to ratio times the tracked face's size count as that person.
-    track_size_ratio: float = field(default=1.5, metadata=_opt(_in_range(1.05, 4.0)))
 
 
 @dataclass(frozen=True)

@@ -21,14 +21,6 @@ found face is never reused, and a real look comes at least every ``recheck_s`` r
 On the Pi this takes the waiting robot from two face searches a second to one every few
 seconds; ``recheck_s = 0`` turns it off.
 
-While someone is there, the next look first searches only around the face the last look found
-(``track``): a region ``track_margin`` face sizes wider on every side, for faces between
-1/``track_size_ratio`` and ``track_size_ratio`` times its size, which is a fifth to a tenth of a
-full search. This is detect-then-track, as face-tracking robots do it: the found face is a real
-detection in the new frame, never a reused one, and when the region holds no face (the person
-moved, or the robot turned) the full search runs at once. Only the tracked person is reported
-by such a look; a full search runs whenever nobody is tracked.
-
 The distance comes from a pinhole camera: an average face (``face_width_m`` wide) that shows
 ``w`` pixels wide is ``focal_px * face_width_m / w`` metres away.
 """
@@ -72,11 +64,6 @@ def _load_cascade(path: str | None) -> Any:
     return cascade
 
 
-def _check_frame(frame: Frame) -> None:
-    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-        raise ValueError(f"expected an H x W x 3 uint8 BGR frame, got {frame.shape} {frame.dtype}")
-
-
 def _nested(inner: tuple[int, int, int, int], outer: tuple[int, int, int, int]) -> bool:
     """True when ``outer`` is a much larger box around ``inner``'s centre (a false positive
     the cascade sometimes fires on a head and shoulders around a face it also found)."""
@@ -110,9 +97,6 @@ class HaarPersonDetector:
         cascade: str | None = None,
         recheck_s: float = 5.0,
         change_threshold: float = 3.0,
-        track: bool = True,
-        track_margin: float = 1.0,
-        track_size_ratio: float = 1.5,
     ) -> None:
         if frame_width < 64:
             raise ValueError(f"frame_width must be >= 64 px, got {frame_width}")
@@ -128,10 +112,6 @@ class HaarPersonDetector:
             raise ValueError(f"recheck_s must be >= 0, got {recheck_s}")
         if change_threshold <= 0:
             raise ValueError(f"change_threshold must be > 0, got {change_threshold}")
-        if not 0.05 <= track_margin <= 5:
-            raise ValueError(f"track_margin must be in 0.05..5, got {track_margin}")
-        if not 1.05 <= track_size_ratio <= 4:
-            raise ValueError(f"track_size_ratio must be in 1.05..4, got {track_size_ratio}")
         focal_length_px(frame_width, hfov_deg)  # validates hfov_deg
         self._cascade = _load_cascade(cascade)
         self._clock = clock if clock is not None else MonotonicClock()
@@ -145,21 +125,13 @@ class HaarPersonDetector:
         self.threaded = threaded
         self.recheck_s = recheck_s
         self.change_threshold = change_threshold
-        self.track = track
-        self.track_margin = track_margin
-        self.track_size_ratio = track_size_ratio
         #: Looks answered "nobody" from an unchanged scene, without the search.
         self.unchanged = 0
-        #: Looks answered by the search around the last face (the full search not needed).
-        self.tracked = 0
-        # the nearest face of the last look, in frame pixels (None: nobody to track)
-        self._track_box: tuple[int, int, int, int] | None = None
         # the thumbnail and time of the last real look that found nobody (None: none such)
         self._empty_scene: tuple[np.ndarray, float] | None = None
         self._last = Detection(time=-math.inf)
         self._last_start = -math.inf
-        #: Looks that ran a search (of the whole frame, around the tracked face, or both), not
-        #: served from the cache or from the unchanged-scene check.
+        #: How many looks were actually run (not served from the cache).
         self.looks = 0
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -173,75 +145,29 @@ class HaarPersonDetector:
         return self._last
 
     def detect(self, frame: Frame, now: float | None = None) -> Detection:
-        """Look for faces in the whole of ``frame`` now (no rate limit, always inline)."""
+        """Look for faces in ``frame`` now (no rate limit, always inline)."""
+        import cv2
+
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise ValueError(
+                f"expected an H x W x 3 uint8 BGR frame, got {frame.shape} {frame.dtype}"
+            )
         when = self._clock.now() if now is None else now
-        _check_frame(frame)
-        scale = min(1.0, self.frame_width / frame.shape[1])
+        height, width = frame.shape[:2]
+        scale = min(1.0, self.frame_width / width)
+        small: np.ndarray = frame
+        if scale < 1.0:
+            size = (self.frame_width, max(1, round(height * scale)))
+            small = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+        gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
         found = self._cascade.detectMultiScale(
-            self._gray(frame, scale),
+            gray,
             scaleFactor=self.scale_factor,
             minNeighbors=self.min_neighbors,
             minSize=(self.min_face_px, self.min_face_px),
         )
-        return Detection(time=when, faces=self._faces(found, scale, (0, 0), frame.shape[1]))
-
-    def detect_near(
-        self, frame: Frame, box: tuple[int, int, int, int], now: float | None = None
-    ) -> Detection:
-        """Look for a face of about ``box``'s size around ``box`` (frame pixels) only.
-
-        The region is ``track_margin`` box sizes wider on each side; faces between
-        1/``track_size_ratio`` and ``track_size_ratio`` times the box's width count. Only the
-        region is shrunk and searched, so the cost follows its area, not the frame's. An
-        empty result says nothing about the rest of the frame.
-        """
-        when = self._clock.now() if now is None else now
-        _check_frame(frame)
-        height, width = frame.shape[:2]
-        bx, by, bw, bh = box
-        scale = min(1.0, self.frame_width / width)
-        # the region's edges on whole shrunk pixels (a multiple of `step` frame pixels), so
-        # it is shrunk onto the same pixel grid as the whole frame and the cascade sees the
-        # same picture there as a whole-frame search would
-        step = width // math.gcd(width, self.frame_width) if scale < 1.0 else 1
-        reach_x, reach_y = self.track_margin * bw, self.track_margin * bh
-        x0 = max(0, int(bx - reach_x) // step * step)
-        y0 = max(0, int(by - reach_y) // step * step)
-        x1 = min(width, -(-math.ceil(bx + bw + reach_x) // step) * step)
-        y1 = min(height, -(-math.ceil(by + bh + reach_y) // step) * step)
-        smallest = max(self.min_face_px, int(bw * scale / self.track_size_ratio))
-        largest = max(smallest + 1, math.ceil(bw * scale * self.track_size_ratio))
-        found: Any = ()
-        if min(x1 - x0, y1 - y0) * scale >= smallest:
-            found = self._cascade.detectMultiScale(
-                self._gray(frame[y0:y1, x0:x1], scale),
-                scaleFactor=self.scale_factor,
-                minNeighbors=self.min_neighbors,
-                minSize=(smallest, smallest),
-                maxSize=(largest, largest),
-            )
-        return Detection(time=when, faces=self._faces(found, scale, (x0, y0), width))
-
-    @staticmethod
-    def _gray(image: np.ndarray, scale: float) -> np.ndarray:
-        """``image`` shrunk by ``scale`` (area averaging) and in grey."""
-        import cv2
-
-        if scale < 1.0:
-            rows, cols = image.shape[:2]
-            size = (max(1, round(cols * scale)), max(1, round(rows * scale)))
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
-
-    def _faces(
-        self, found: Any, scale: float, offset: tuple[int, int], width: int
-    ) -> tuple[FaceBox, ...]:
-        """The cascade's boxes (in an image shrunk by ``scale`` whose corner is ``offset`` frame
-        pixels in) as faces in frame pixels with distance and bearing, nearest first, boxes
-        around boxes dropped."""
-        ox, oy = offset
         boxes = [
-            (round(x / scale) + ox, round(y / scale) + oy, round(w / scale), round(h / scale))
+            (round(x / scale), round(y / scale), round(w / scale), round(h / scale))
             for x, y, w, h in (tuple(int(v) for v in b) for b in found)
         ]
         boxes = [b for b in boxes if not any(_nested(o, b) for o in boxes if o is not b)]
@@ -258,24 +184,8 @@ class HaarPersonDetector:
             for x, y, w, h in boxes
         ]
         faces.sort(key=lambda f: f.distance_m)
-        return tuple(faces)
-
-    def _look(self, frame: Frame, when: float) -> Detection:
-        """One look: around the tracked face first (when there is one), else the whole frame."""
         self.looks += 1
-        box = self._track_box if self.track else None
-        result = None
-        if box is not None:
-            result = self.detect_near(frame, box, when)
-            if result.faces:
-                self.tracked += 1
-            else:
-                result = None
-        if result is None:
-            result = self.detect(frame, when)
-        face = result.nearest
-        self._track_box = None if face is None else (face.x, face.y, face.w, face.h)
-        return result
+        return Detection(time=when, faces=tuple(faces))
 
     def update(self, frame: Frame | None) -> Detection:
         """Start a look at ``frame`` when one is due; return the latest finished result."""
@@ -290,7 +200,7 @@ class HaarPersonDetector:
             return self._last
         if not self.threaded:
             self._last_start = now
-            self._last = self._look(frame, now)
+            self._last = self.detect(frame, now)
             self._remember(thumb, self._last, now)
             return self._last
         with self._lock:
@@ -318,7 +228,7 @@ class HaarPersonDetector:
                 frame, when = self._pending
                 self._pending = None
             try:
-                result = self._look(frame, when)
+                result = self.detect(frame, when)
             except Exception:
                 log.exception("person detector: a look failed")
                 result = self._last

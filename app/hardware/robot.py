@@ -373,9 +373,6 @@ def _build_person(config: Config, clock: Clock, hfov_deg: float) -> PersonDetect
         threaded=not clock.is_virtual,
         recheck_s=cfg.recheck_s,
         change_threshold=cfg.change_threshold,
-        track=cfg.track,
-        track_margin=cfg.track_margin,
-        track_size_ratio=cfg.track_size_ratio,
     )
 
 
