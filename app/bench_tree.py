@@ -16,7 +16,13 @@ count the OpenCV threads of a face search, which are the app's work):
   blocks interleaved with the app's so both see the same machine: one **shaped like the
   app's** (a guard that fails, a memory sequence whose first leaf runs: about four nodes
   ticked), and one whose **every node is ticked** every tick (sequences of succeeding
-  leaves, the last one running).
+  leaves, the last one running);
+* the **machine's pace**: a plain 8-node tree (a sequence of six succeeding leaves and a
+  running one), the tree ../shared/DESIGN.md measured at about 50 µs a tick
+  (:data:`REFERENCE_PLAIN_8_US`), ticked in the same blocks. This VM's speed swings by a
+  factor of up to two within the hour (other tenants), which moves every absolute figure but
+  hardly the ratios; the speed scaled to the reference machine's pace says what the same
+  run would give there.
 """
 
 from __future__ import annotations
@@ -35,6 +41,9 @@ from app.config import Config
 from app.runtime import Runtime
 from app.sim.world import SimWorld
 
+#: CPU µs per tick of a plain 8-node py_trees tree on the machine ../shared/DESIGN.md describes.
+REFERENCE_PLAIN_8_US = 50.0
+
 
 @dataclass(frozen=True)
 class TreeBench:
@@ -47,6 +56,8 @@ class TreeBench:
     hardware_us: float
     bare_shape_us: float
     bare_full_us: float
+    #: The plain 8-node tree (the machine's pace; see :data:`REFERENCE_PLAIN_8_US`).
+    plain_8_us: float
     simulated_s: float
     cpu_s: float
     wall_s: float
@@ -65,6 +76,23 @@ class TreeBench:
     def cpu_speed(self) -> float:
         """Simulated seconds per second of the loop's CPU time (all its threads)."""
         return self.simulated_s / self.cpu_s
+
+    @property
+    def reference_speed(self) -> float:
+        """:attr:`cpu_speed` at the reference machine's pace (this machine's plain 8-node
+        tick against :data:`REFERENCE_PLAIN_8_US`)."""
+        return self.cpu_speed * self.plain_8_us / REFERENCE_PLAIN_8_US
+
+
+def plain_tree(nodes: int = 8) -> py_trees.behaviour.Behaviour:
+    """A sequence of ``nodes - 2`` succeeding leaves and a running one: every node ticks."""
+    if nodes < 2:
+        raise ValueError(f"a plain tree needs at least 2 nodes, got {nodes}")
+    leaves: list[py_trees.behaviour.Behaviour] = [
+        py_trees.behaviours.Success(f"plain {i}") for i in range(nodes - 2)
+    ]
+    leaves.append(py_trees.behaviours.Running("plain running"))
+    return py_trees.composites.Sequence("plain", memory=False, children=leaves)
 
 
 def bare_tree_like(root: py_trees.behaviour.Behaviour) -> py_trees.behaviour.Behaviour:
@@ -185,9 +213,10 @@ def bench_tree(
             watch = _time_simulated_hardware(rt)
             watch.mark_ticks(rt.root)
             bare_shape, bare_full = bare_tree_like(rt.root), bare_tree_full(rt.root)
+            plain = plain_tree(8)
             nodes = sum(1 for _ in rt.root.iterate())
             assert nodes == sum(1 for _ in bare_full.iterate())
-            app_cpu = shape_cpu = full_cpu = 0.0
+            app_cpu = shape_cpu = full_cpu = plain_cpu = 0.0
             tree_wall = hardware_wall = loop_wall = 0.0
             bare_ticks = ticks = 0
             start = rt.now
@@ -209,9 +238,13 @@ def bench_tree(
                 for _ in range(block):
                     bare_full.tick_once()
                 t3 = time.process_time()
+                for _ in range(block):
+                    plain.tick_once()
+                t4 = time.process_time()
                 app_cpu += t1 - t0
                 shape_cpu += t2 - t1
                 full_cpu += t3 - t2
+                plain_cpu += t4 - t3
                 loop_wall += w1 - w0
                 hardware_wall += watch.seconds - h0
                 tree_wall += (rt.stats.total_s - s0) - (watch.in_tick_seconds - k0)
@@ -232,6 +265,7 @@ def bench_tree(
                 hardware_us=hardware_us,
                 bare_shape_us=shape_cpu / bare_ticks * 1e6,
                 bare_full_us=full_cpu / bare_ticks * 1e6,
+                plain_8_us=plain_cpu / bare_ticks * 1e6,
                 simulated_s=rt.now - start,
                 cpu_s=app_cpu,
                 wall_s=loop_wall,
@@ -258,5 +292,8 @@ def report(b: TreeBench) -> str:
             f"  whole loop (tick, robot, world):         {b.loop_us:7.1f} µs  ({ratio(b.loop_us)})",
             f"  speed: {b.speed:.0f} simulated seconds per wall-clock second (target >= 1000x); "
             f"{b.cpu_speed:.0f} per CPU second",
+            f"  machine's pace: a plain 8-node tree ticks in {b.plain_8_us:.1f} µs here "
+            f"({REFERENCE_PLAIN_8_US:.0f} µs in DESIGN.md); at that pace the speed would be "
+            f"{b.reference_speed:.0f}x",
         ]
     )

@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import py_trees
 
-from app.bench_tree import bare_tree_full, bare_tree_like, bench_tree, report
+from app.bench_tree import (
+    REFERENCE_PLAIN_8_US,
+    bare_tree_full,
+    bare_tree_like,
+    bench_tree,
+    plain_tree,
+    report,
+)
 from app.testing import sim_config
 from trees import create_tree
 
@@ -46,8 +53,16 @@ def test_the_benchmark_splits_the_loop_into_app_and_simulated_hardware() -> None
     assert result.bare_shape_us < result.bare_full_us
     assert result.speed == result.simulated_s / result.wall_s
     assert result.cpu_speed == result.simulated_s / result.cpu_s
+    assert result.reference_speed == result.cpu_speed * result.plain_8_us / REFERENCE_PLAIN_8_US
     text = report(result)
     assert "every-node bare" in text and "sensing = query" in text
+    assert f"at that pace the speed would be {result.reference_speed:.0f}x" in text
+
+
+def test_the_plain_tree_ticks_every_one_of_its_nodes() -> None:
+    tree = plain_tree(8)
+    assert sum(1 for _ in tree.iterate()) == 8
+    assert len(_ticked(tree)) == 8 and tree.status == py_trees.common.Status.RUNNING
 
 
 def test_the_benchmark_can_run_the_real_robots_stream() -> None:
