@@ -276,6 +276,44 @@ class SensorState:
         return max(0.0, min(1.0, self.battery_charge_mah / self.battery_capacity_mah))
 
 
+#: Drive Direct (0, 0) this many times before the stop sequence of :func:`stop_robot`: a
+#: command the dead process had half written (a song is the longest the driver sends, 35
+#: bytes) takes its missing data bytes from these, and the whole ones after it stop the
+#: wheels whatever it was (a zero byte is no opcode: the robot skips it).
+STOP_REPEATS = 8
+
+
+def stop_robot(url: str, baudrate: int = 115200, *, brc_wake: bool = False) -> int:
+    """Stop a Create 2 whose driver died: wheels to zero, stream paused, Passive mode.
+
+    For the moment after the app's process is gone without closing the port (SIGKILL, a
+    crash in C code, the watchdog's abort): the OI has no timeout, so the robot would keep
+    the last drive command until something else is sent. systemd runs this from the unit's
+    ``ExecStopPost=`` (``affecta stop-base``) before it restarts the service. It opens the
+    port without the driver's handshake (nothing is waited for, nothing read), writes and
+    drains the stop, and closes; returns the bytes written. OSError (pyserial's
+    SerialException is one) when the port cannot be opened or written.
+    """
+    import serial
+
+    from app.hardware import protocol_sim
+
+    protocol_sim.install()
+    port = serial.serial_for_url(
+        url, do_not_open=True, baudrate=baudrate, timeout=0, write_timeout=1.0
+    )
+    if brc_wake:
+        port.rts = False  # (BRC high: do not pulse the robot awake or asleep)
+    port.open()
+    try:
+        data = oi.drive_direct(0, 0) * STOP_REPEATS + oi.pause_resume_stream(False) + oi.start()
+        port.write(data)
+        port.flush()
+        return len(data)
+    finally:
+        port.close()
+
+
 def motion_allowed(left_mm_s: int, right_mm_s: int, hazard: str | None) -> bool:
     """Whether wheel speeds may run under ``hazard``.
 

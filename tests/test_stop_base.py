@@ -1,0 +1,92 @@
+"""`affecta stop-base` stops a Create 2 that a dead process left driving, byte for byte on the
+simulated robot's serial line, and the service runs it after the app is gone."""
+
+from __future__ import annotations
+
+import shlex
+from collections.abc import Iterator
+
+import pytest
+from test_deploy_unit import INSTALLED_BIN, UNIT, one, unit_settings
+
+from app.cli import build_parser, main
+from app.clock import VirtualClock
+from app.hardware import oi
+from app.hardware.protocol_sim import register_sim, unregister_sim
+from app.hardware.roomba import Roomba
+from app.hardware.sim_roomba import SimRoomba
+from app.sim.room import PAPER_ROOMS
+
+
+@pytest.fixture
+def robot() -> Iterator[tuple[SimRoomba, str, VirtualClock]]:
+    clock = VirtualClock()
+    sim = SimRoomba(PAPER_ROOMS["6x5"], clock, seed=1)
+    url = register_sim("stop-base-test", sim)
+    yield sim, url, clock
+    unregister_sim("stop-base-test")
+
+
+def _left_driving(url: str, clock: VirtualClock) -> None:
+    """What a killed app leaves: the robot in Safe mode with a drive command in force, the
+    port never closed (the driver's own stop never sent)."""
+    driver = Roomba(url, clock=clock, threaded=False)
+    driver.open()
+    clock.advance(0.1)
+    driver.poll()
+    driver.drive_direct(150, 150)
+    clock.advance(0.1)
+    driver.poll()
+    # SIGKILL: nothing more is written; the driver object is simply abandoned
+
+
+def test_a_robot_left_driving_by_a_dead_app_keeps_driving_until_stop_base(robot, capsys):
+    sim, url, clock = robot
+    _left_driving(url, clock)
+    clock.advance(2.0)
+    assert sim.wheel_velocities == (150, 150) and sim.mode == oi.MODE_SAFE  # the OI's no-timeout
+
+    assert main(["stop-base", "--port", url]) == 0
+    clock.advance(0.1)
+    assert sim.wheel_velocities == (0, 0)
+    assert sim.mode == oi.MODE_PASSIVE and not sim.streaming
+    x = sim.pose.x
+    clock.advance(5.0)
+    assert sim.pose.x == x  # and it stays put
+    assert "stop sent" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("written", [[oi.DRIVE_DIRECT, 0], list(oi.song(0, [(60, 16)] * 16))[:9]])
+def test_a_half_written_command_cannot_swallow_the_stop(robot, written):
+    sim, url, clock = robot
+    _left_driving(url, clock)
+    sim.receive(bytes(written))  # the process died in the middle of writing this command
+    assert main(["stop-base", "--port", url]) == 0
+    clock.advance(0.1)
+    assert sim.wheel_velocities == (0, 0) and sim.mode == oi.MODE_PASSIVE
+
+
+def test_an_unreachable_robot_is_a_clear_error(capsys):
+    status = main(["stop-base", "--port", "/dev/affecta-no-such-port"])
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "cannot send the stop to the robot on /dev/affecta-no-such-port" in err
+    assert "may still be moving" in err
+
+
+def test_the_simulated_robot_needs_no_stop(tmp_path, capsys):
+    config = tmp_path / "sim.toml"
+    config.write_text('[robot]\nbackend = "sim"\n')
+    assert main(["stop-base", "--config", str(config)]) == 0
+    assert "stops with its process" in capsys.readouterr().out
+
+
+def test_the_service_stops_the_robot_after_its_process_has_gone():
+    s = unit_settings(UNIT.read_text())
+    command = one(s, "Service", "ExecStopPost")
+    assert command.startswith("-")  # an unreachable robot must not fail the stop itself
+    argv = shlex.split(command[1:])
+    assert argv[0] == INSTALLED_BIN
+    args = build_parser().parse_args(argv[1:])
+    start = build_parser().parse_args(shlex.split(one(s, "Service", "ExecStart"))[1:])
+    assert args.command == "stop-base" and args.config == start.config  # the same robot
