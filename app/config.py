@@ -219,6 +219,9 @@ class RobotConfig:
     command_timeout_s: float = field(default=1.0, metadata=_opt(_positive))
     #: Pulse the BRC pin (wired to the adapter's RTS) to wake a sleeping robot on open.
     brc_wake: bool = False
+    #: The real robot only: a small guard process stops the wheels if the app is killed
+    #: (SIGKILL, a crash) without stopping them itself (app.hardware.stop_guard).
+    stop_guard: bool = True
     #: How the driver reads the sensors: "stream" (a checksummed frame every 15 ms, what a
     #: real robot uses), "query" (one Query List per tick: virtual-clock simulation only) or
     #: "auto" (query on a virtual clock, stream otherwise). See app.hardware.roomba.

@@ -48,7 +48,7 @@ def _stop_base(args: argparse.Namespace) -> int:
     url = args.port if args.port is not None else robot.port
     try:
         written = stop_robot(url, robot.baudrate, brc_wake=robot.brc_wake)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:  # (a bad URL or baud rate is a ValueError)
         raise UserError(
             f"cannot send the stop to the robot on {url}: {exc} (if its cable is out or it is "
             "off, it may still be moving: press its Clean button or lift it)"

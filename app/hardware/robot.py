@@ -293,6 +293,7 @@ def build_robot(
         command_timeout_s=robot_cfg.command_timeout_s,
         brc_wake=robot_cfg.brc_wake,
         sensing=sensing,
+        stop_guard=robot_cfg.stop_guard and robot_cfg.backend == "roomba",
     )
     try:
         scene = sim.scene if sim is not None else None

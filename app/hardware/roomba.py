@@ -61,6 +61,9 @@ DEFAULT_STREAM_PACKETS: tuple[int, ...] = (
     45, 46, 47, 48, 49, 50, 51,
 )  # fmt: skip
 
+#: URLs only this process can open: no other process could stop the robot through them.
+_IN_PROCESS_URLS = ("sim://", "loop://")
+
 #: A polled driver reads up to this much per read: its port has timeout 0, so a read returns
 #: what has arrived at once (one call, where asking ``in_waiting`` first takes two); a poll
 #: that came late leaves the rest for the next.
@@ -283,6 +286,12 @@ class SensorState:
 STOP_REPEATS = 8
 
 
+def stop_sequence() -> bytes:
+    """The bytes that stop a Create 2 whatever its driver was doing (see :data:`STOP_REPEATS`):
+    wheels to zero, the stream paused, Start (Passive mode: actuators off, it charges)."""
+    return oi.drive_direct(0, 0) * STOP_REPEATS + oi.pause_resume_stream(False) + oi.start()
+
+
 def stop_robot(url: str, baudrate: int = 115200, *, brc_wake: bool = False) -> int:
     """Stop a Create 2 whose driver died: wheels to zero, stream paused, Passive mode.
 
@@ -306,7 +315,7 @@ def stop_robot(url: str, baudrate: int = 115200, *, brc_wake: bool = False) -> i
         port.rts = False  # (BRC high: do not pulse the robot awake or asleep)
     port.open()
     try:
-        data = oi.drive_direct(0, 0) * STOP_REPEATS + oi.pause_resume_stream(False) + oi.start()
+        data = stop_sequence()
         port.write(data)
         port.flush()
         return len(data)
@@ -461,6 +470,7 @@ class Roomba:
         threaded: bool | None = None,
         max_events: int = 256,
         sensing: str = "stream",
+        stop_guard: bool = False,
     ) -> None:
         if not url:
             raise ValueError("url: a serial port or URL is needed (e.g. /dev/ttyUSB0, sim://NAME)")
@@ -500,6 +510,10 @@ class Roomba:
                 "a reader thread reads a stream"
             )
         self.sensing = sensing
+        #: The dead man's switch (:mod:`app.hardware.stop_guard`) armed while the driver is
+        #: open, when asked for and the port is one another process can open.
+        self.stop_guard = stop_guard and not url.startswith(_IN_PROCESS_URLS)
+        self._guard: Any = None
         self._parser: oi.StreamParser | oi.QueryParser = (
             oi.StreamParser(packets) if sensing == "stream" else oi.QueryParser(packets)
         )
@@ -571,6 +585,11 @@ class Roomba:
                 f"no sensor stream from {self.url} within {wait_s:g} s",
                 "is the robot switched on (press Clean to wake it) and on this port?",
             )
+        if self.stop_guard:
+            from app.hardware.stop_guard import StopGuard
+
+            self._guard = StopGuard(self.url, self.baudrate, brc_wake=self.brc_wake)
+            self._guard.arm()
         return self
 
     def close(self) -> None:
@@ -596,6 +615,9 @@ class Roomba:
             self._commanded = (0, 0)
             self._close_port()
             self._link_state = "closed"
+        guard, self._guard = self._guard, None
+        if guard is not None:  # the robot was stopped above: nothing is left to guard
+            guard.release()
 
     def __enter__(self) -> Roomba:
         return self.open()

@@ -1,0 +1,150 @@
+"""A dead man's switch for the real robot: a small process that stops the Create 2 when the
+app's process dies without closing the driver.
+
+The driver stops the wheels on every way out the app sees (an exception, SIGINT, SIGTERM,
+``atexit``). A SIGKILL, the systemd watchdog's abort or a crash inside C code leaves it no
+chance, and the Open Interface has no timeout: the robot keeps its last drive command. Under
+systemd the unit's ``ExecStopPost=`` (``affecta stop-base``) catches that; a robot run by hand
+has this guard.
+
+:class:`StopGuard` starts a child Python process (``python -I -c``, importing pyserial and
+nothing of the app, so it costs milliseconds and a few MB) with a pipe to it. The child
+blocks reading that pipe. A clean close writes ``bye`` and the child exits without a byte to
+the robot. When the app's process dies in any way, the kernel closes the pipe's other end,
+the child reads end-of-file instead, opens the serial port and sends
+:func:`~app.hardware.roomba.stop_sequence`. The child ignores SIGINT and SIGTERM and runs in
+its own session, so Ctrl-C in the terminal or a signal to the process group cannot take it
+down before the app it guards.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+
+log = logging.getLogger(__name__)
+
+#: What the guard process runs (argv: url, baud rate, "1" to hold RTS low, the stop as hex).
+GUARD_PROGRAM = r"""
+import signal, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+url, baudrate, hold_rts = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
+stop = bytes.fromhex(sys.argv[4])
+sys.stdout.write("armed\n")
+sys.stdout.flush()
+word = sys.stdin.buffer.read()
+if word == b"bye":
+    sys.exit(0)
+try:
+    import serial
+    port = serial.serial_for_url(
+        url, do_not_open=True, baudrate=baudrate, timeout=0, write_timeout=1.0
+    )
+    if hold_rts:
+        port.rts = False
+    port.open()
+    try:
+        port.write(stop)
+        port.flush()
+    finally:
+        port.close()
+except Exception as exc:
+    print(
+        f"affecta stop guard: the app died; the robot on {url} could not be stopped: {exc}",
+        file=sys.stderr,
+    )
+    sys.exit(1)
+print(f"affecta stop guard: the app died; stop sent to the robot on {url}", file=sys.stderr)
+"""
+
+#: Seconds to wait for the guard process to say it is armed (a Pi starts Python in ~0.2 s).
+ARM_TIMEOUT_S = 10.0
+
+
+class StopGuard:
+    """Arms a guard process for the robot on ``url``; :meth:`release` disarms it."""
+
+    def __init__(self, url: str, baudrate: int, *, brc_wake: bool = False) -> None:
+        self.url = url
+        self.baudrate = baudrate
+        self.brc_wake = brc_wake
+        self.process: subprocess.Popen[bytes] | None = None
+
+    @property
+    def armed(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    def arm(self) -> bool:
+        """Start the guard process; whether it is armed. A guard that cannot start is logged
+        as a warning (the robot runs unguarded against SIGKILL), never an error."""
+        from app.hardware.roomba import stop_sequence
+
+        if self.armed:
+            return True
+        argv = [
+            sys.executable,
+            "-I",
+            "-c",
+            GUARD_PROGRAM,
+            self.url,
+            str(self.baudrate),
+            "1" if self.brc_wake else "0",
+            stop_sequence().hex(),
+        ]
+        try:
+            process = subprocess.Popen(
+                argv,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                start_new_session=True,  # not in the terminal's process group: Ctrl-C is ours
+            )
+        except OSError as exc:
+            log.warning("stop guard for %s not started (%s): a SIGKILL would leave the robot "
+                        "driving", self.url, exc)  # fmt: skip
+            return False
+        ready = _readline_within(process, ARM_TIMEOUT_S)
+        if ready != b"armed\n":
+            process.kill()
+            process.wait()
+            log.warning("stop guard for %s did not arm (%r): a SIGKILL would leave the robot "
+                        "driving", self.url, ready)  # fmt: skip
+            return False
+        self.process = process
+        log.debug("stop guard armed for %s (pid %d)", self.url, process.pid)
+        return True
+
+    def release(self, timeout_s: float = 2.0) -> None:
+        """Disarm: the guard exits without a byte to the robot. Idempotent."""
+        process, self.process = self.process, None
+        if process is None:
+            return
+        assert process.stdin is not None
+        try:
+            process.stdin.write(b"bye")
+            process.stdin.close()
+        except OSError:  # it is gone already
+            pass
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        if process.stdout is not None:
+            process.stdout.close()
+
+
+def _readline_within(process: subprocess.Popen[bytes], timeout_s: float) -> bytes:
+    """The child's first line of output, or b"" if none came within ``timeout_s``."""
+    stdout = process.stdout
+    assert stdout is not None
+    out: list[bytes] = []
+    reader = threading.Thread(target=lambda: out.append(stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    return out[0] if out else b""
+
+
+__all__ = ["ARM_TIMEOUT_S", "GUARD_PROGRAM", "StopGuard"]

@@ -1,0 +1,167 @@
+"""The stop guard: a robot driven by a process that is SIGKILLed stops anyway, and a clean
+close disarms the guard without a byte to the robot. Across real processes: the robot is
+`affecta roomba-sim` on a pty, the app a child Python driving it with the real driver."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from app.hardware import oi
+from app.hardware.stop_guard import StopGuard
+
+ROOT = Path(__file__).resolve().parent.parent
+
+DRIVER = """
+import sys, time
+from app.clock import MonotonicClock
+from app.hardware.roomba import Roomba
+robot = Roomba(sys.argv[1], clock=MonotonicClock(), stop_guard=sys.argv[2] == "1")
+robot.open()
+print("guard armed" if robot._guard is not None and robot._guard.armed else "no guard", flush=True)
+if sys.argv[3] == "close":
+    robot.drive_direct(150, 150)
+    time.sleep(0.2)
+    robot.close()
+    print("closed", flush=True)
+    time.sleep(60)
+while True:  # the app at work: a drive command every tick, until it is killed
+    robot.drive_direct(150, 150)
+    time.sleep(0.05)
+"""
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+    """A simulated Create 2 on a pty, and the file where it writes its state every 20 ms."""
+    status = tmp_path / "robot.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "roomba-sim", "--status-file", str(status)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("pty: /dev/"), line
+        yield line.split(":", 1)[1].strip(), status
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _robot(status: Path) -> dict:
+    for _ in range(50):
+        try:
+            return json.loads(status.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            time.sleep(0.02)
+    raise AssertionError(f"no status in {status}")
+
+
+def _wait_for(status: Path, what, timeout_s: float = 5.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        state = _robot(status)
+        if what(state) or time.monotonic() > deadline:
+            return state
+        time.sleep(0.02)
+
+
+def _app(port: str, guard: bool, end: str) -> subprocess.Popen[str]:
+    app = subprocess.Popen(
+        [sys.executable, "-c", DRIVER, port, "1" if guard else "0", end],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert app.stdout is not None
+    return app
+
+
+@pytest.mark.parametrize("guard", [True, False])
+def test_a_killed_app_leaves_the_robot_stopped_only_with_the_guard(served, guard):
+    port, status = served
+    app = _app(port, guard, "kill")
+    try:
+        assert app.stdout is not None
+        assert app.stdout.readline().strip() == ("guard armed" if guard else "no guard")
+        driving = _wait_for(status, lambda s: s["wheels_mm_s"] == [150, 150])
+        assert driving["wheels_mm_s"] == [150, 150] and driving["mode"] == oi.MODE_SAFE
+        os.kill(app.pid, signal.SIGKILL)
+        app.wait(timeout=10)
+        after = _wait_for(status, lambda s: s["wheels_mm_s"] == [0, 0], timeout_s=3.0)
+    finally:
+        if app.poll() is None:
+            app.kill()
+            app.wait()
+    if guard:
+        assert after["wheels_mm_s"] == [0, 0] and after["mode"] == oi.MODE_PASSIVE
+    else:  # what the guard is for: the Open Interface has no timeout
+        assert after["wheels_mm_s"] == [150, 150] and after["mode"] == oi.MODE_SAFE
+
+
+def test_a_clean_close_disarms_the_guard_without_touching_the_robot(served):
+    port, status = served
+    app = _app(port, True, "close")
+    try:
+        assert app.stdout is not None
+        assert app.stdout.readline().strip() == "guard armed"
+        assert app.stdout.readline().strip() == "closed"  # the driver stopped the robot itself
+        stopped = _wait_for(status, lambda s: s["wheels_mm_s"] == [0, 0])
+        assert stopped["mode"] == oi.MODE_PASSIVE
+        commands = stopped["commands"]
+        time.sleep(0.3)
+        assert _robot(status)["commands"] == commands  # the released guard sent nothing
+    finally:
+        app.kill()
+        app.wait()
+    assert app.stderr is not None and "stop guard" not in app.stderr.read()
+
+
+def test_a_guard_that_cannot_reach_the_robot_says_so(capfd):
+    guard = StopGuard("/dev/affecta-no-such-port", 115200)
+    assert guard.arm() and guard.armed
+    process = guard.process
+    assert process is not None and process.stdin is not None
+    process.stdin.close()  # as when the app dies: end of file, no "bye"
+    assert process.wait(timeout=10) == 1
+    guard.process = None
+    err = capfd.readouterr().err
+    assert "the robot on /dev/affecta-no-such-port could not be stopped" in err
+
+
+def test_the_real_robot_is_guarded_unless_switched_off_and_the_simulated_one_never(served):
+    from app.config import config_from_dict
+    from app.hardware import build_robot
+
+    port, _ = served
+    sim_devices = {
+        "camera": {"backend": "sim"},
+        "microphone": {"backend": "sim"},
+        "voice": {"backend": "sim"},
+    }
+    for robot_cfg, guarded in (
+        ({"backend": "roomba", "port": port}, True),
+        ({"backend": "roomba", "port": port, "stop_guard": False}, False),
+        ({"backend": "sim"}, False),  # sim://: no other process could reach it
+    ):
+        robot = build_robot(config_from_dict({"robot": robot_cfg, **sim_devices}))
+        try:
+            robot.open()
+            guard = robot.base._guard
+            assert (guard is not None and guard.armed) == guarded, robot_cfg
+        finally:
+            robot.close()
+        assert robot.base._guard is None  # released with the robot
