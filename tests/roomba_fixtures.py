@@ -1,4 +1,5 @@
-"""Fixtures for the Roomba tests: a simulated Create 2 on a ``sim://`` link, and helpers.
+"""Fixtures for the Roomba tests: a simulated Create 2 on a ``sim://`` link, and helpers;
+and the simulator served on a pty in its own process (:func:`roomba_sim_on_a_pty`).
 
 The driver under test is the real one, talking real OI bytes through pyserial to
 :class:`~app.hardware.sim_roomba.SimRoomba`; time is a :class:`~app.clock.VirtualClock` that
@@ -7,9 +8,13 @@ the helpers advance in 1 ms steps, polling the driver each step like the runtime
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import subprocess
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +25,7 @@ from app.hardware.sim_roomba import Pose, SimRoomba
 from app.sim.room import Obstacle, Room
 
 _names = itertools.count()
+ROOT = Path(__file__).resolve().parent.parent
 
 #: 1 ms in the virtual clock; a power of two fraction would avoid drift, but the driver
 #: and the sim must cope with ordinary float time, so tests use ordinary steps.
@@ -89,3 +95,24 @@ def run_until(
         if predicate():
             return True
     return False
+
+
+@contextlib.contextmanager
+def roomba_sim_on_a_pty(status_file: Path, *extra: str) -> Iterator[str]:
+    """``affecta roomba-sim`` in its own process, writing its state to ``status_file`` every
+    20 ms; yields the pty a driver (in any process) opens as the robot's serial port."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "roomba-sim", *extra, "--status-file", str(status_file)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("pty: /dev/"), line
+        yield line.split(":", 1)[1].strip()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

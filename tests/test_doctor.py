@@ -8,8 +8,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from roomba_fixtures import roomba_sim_on_a_pty
 
 from app import doctor
 from app.cli import main
@@ -116,18 +115,7 @@ def test_a_bad_config_is_a_failed_check_not_a_crash(tmp_path, capsys):
 
 def test_robot_served_by_roomba_sim_answers_and_is_left_passive(tmp_path, capsys):
     status = tmp_path / "status.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "roomba-sim", "--seed", "1", "--status-file", str(status)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("pty: /dev/"), line
-        port = line.split(":", 1)[1].strip()
+    with roomba_sim_on_a_pty(status, "--seed", "1") as port:
         cfg = write_config(tmp_path, {"robot": {"backend": "roomba", "port": port}, **SIM_DEVICES})
         code, lines, _ = doctor_cli(capsys, "--config", str(cfg))
         assert code == 0, lines
@@ -137,9 +125,6 @@ def test_robot_served_by_roomba_sim_answers_and_is_left_passive(tmp_path, capsys
         time.sleep(0.1)  # the simulator writes its status every 20 ms
         final = json.loads(status.read_text())
         assert final["mode"] == oi.MODE_PASSIVE and final["wheels_mm_s"] == [0, 0]
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 def test_a_port_where_nothing_answers_says_to_wake_the_robot():

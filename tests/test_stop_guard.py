@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from roomba_fixtures import roomba_sim_on_a_pty
 
 from app.hardware import oi
 from app.hardware.stop_guard import StopGuard
@@ -43,21 +44,8 @@ while True:  # the app at work: a drive command every tick, until it is killed
 def served(tmp_path: Path) -> Iterator[tuple[str, Path]]:
     """A simulated Create 2 on a pty, and the file where it writes its state every 20 ms."""
     status = tmp_path / "robot.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "roomba-sim", "--status-file", str(status)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("pty: /dev/"), line
-        yield line.split(":", 1)[1].strip(), status
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+    with roomba_sim_on_a_pty(status) as port:
+        yield port, status
 
 
 def _robot(status: Path) -> dict:
