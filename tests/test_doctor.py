@@ -23,7 +23,6 @@ from app.config import Config, config_from_dict
 from app.hardware import oi
 from app.store import Store, store_path
 
-ROOT = Path(__file__).resolve().parent.parent
 SIM_DEVICES = {
     "voice": {"backend": "sim"},
     "camera": {"backend": "sim"},
