@@ -89,6 +89,11 @@ def configure_logging(verbosity: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["stop-base"]:  # the robot may be moving: no other command's imports
+        from app.emergency_stop import main as stop_base
+
+        return stop_base(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(args.verbose)

@@ -4,18 +4,24 @@ simulated robot's serial line, and the service runs it after the app is gone."""
 from __future__ import annotations
 
 import shlex
+import subprocess
+import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from test_deploy_unit import INSTALLED_BIN, UNIT, one, unit_settings
 
 from app.cli import build_parser, main
 from app.clock import VirtualClock
+from app.emergency_stop import PADDING, raw_port, stop_robot, stop_sequence
 from app.hardware import oi
 from app.hardware.protocol_sim import register_sim, unregister_sim
-from app.hardware.roomba import Roomba
+from app.hardware.roomba import DEFAULT_STREAM_PACKETS, Roomba
 from app.hardware.sim_roomba import SimRoomba
 from app.sim.room import PAPER_ROOMS
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture
@@ -56,14 +62,58 @@ def test_a_robot_left_driving_by_a_dead_app_keeps_driving_until_stop_base(robot,
     assert "stop sent" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("written", [[oi.DRIVE_DIRECT, 0], list(oi.song(0, [(60, 16)] * 16))[:9]])
-def test_a_half_written_command_cannot_swallow_the_stop(robot, written):
+def _commands_the_driver_sends() -> dict[str, bytes]:
+    packets = DEFAULT_STREAM_PACKETS
+    return {
+        "stream request": oi.stream(packets),
+        "query list": oi.query_list(packets),
+        "16-note song": oi.song(0, [(60 + i, 8) for i in range(16)]),
+        "drive direct": oi.drive_direct(150, 150),
+        "pwm motors": oi.pwm_motors(0, 60, 0),
+    }
+
+
+def test_no_half_written_command_can_swallow_the_stop(robot):
+    """Whatever the dead process was writing, cut off after any byte, the stop still stops."""
     sim, url, clock = robot
-    _left_driving(url, clock)
-    sim.receive(bytes(written))  # the process died in the middle of writing this command
-    assert main(["stop-base", "--port", url]) == 0
-    clock.advance(0.1)
-    assert sim.wheel_velocities == (0, 0) and sim.mode == oi.MODE_PASSIVE
+    failures = []
+    for name, command in _commands_the_driver_sends().items():
+        for cut in range(1, len(command)):
+            sim.receive(oi.start() + oi.safe() + oi.drive_direct(150, 150))
+            clock.advance(0.1)
+            assert sim.wheel_velocities == (150, 150)
+            sim.receive(command[:cut])  # the process died in the middle of writing this
+            stop_robot(url)
+            clock.advance(0.1)
+            if sim.wheel_velocities != (0, 0) or sim.mode != oi.MODE_PASSIVE:
+                failures.append((name, cut, sim.wheel_velocities, sim.mode))
+    assert not failures
+
+
+def test_the_stop_is_the_open_interfaces_own_commands():
+    assert stop_sequence() == (
+        bytes(PADDING) + oi.drive_direct(0, 0) * 2 + oi.pause_resume_stream(False) + oi.start()
+    )
+
+
+def test_a_spy_url_is_stopped_on_its_port_and_its_wire_log_kept():
+    assert raw_port("spy:///dev/ttyUSB0?file=wire.log") == "/dev/ttyUSB0"
+    assert raw_port("spy://COM3?file=x") == "COM3"
+    assert raw_port("/dev/ttyUSB0") == "/dev/ttyUSB0"
+    assert raw_port("socket://robot.local:2000") == "socket://robot.local:2000"
+
+
+def test_stop_base_starts_without_the_rest_of_the_command_line():
+    code = (
+        "import sys; from app.cli import main; main(['stop-base', '--port', '/dev/affecta-none']);"
+        "heavy = [m for m in sys.modules if m.startswith(('app.commands', 'app.hardware', "
+        "'numpy', 'cv2', 'py_trees', 'trees', 'behaviors'))]; print(sorted(heavy))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
+    assert done.stdout.strip() == "[]", done.stdout
+    assert "cannot send the stop" in done.stderr
 
 
 def test_an_unreachable_robot_is_a_clear_error(capsys):

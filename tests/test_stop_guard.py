@@ -22,15 +22,17 @@ from app.hardware.stop_guard import StopGuard
 ROOT = Path(__file__).resolve().parent.parent
 
 DRIVER = """
-import sys, time
+import os, sys, time
 from app.clock import MonotonicClock
 from app.hardware.roomba import Roomba
 robot = Roomba(sys.argv[1], clock=MonotonicClock(), stop_guard=sys.argv[2] == "1")
 robot.open()
 print("guard armed" if robot._guard is not None and robot._guard.armed else "no guard", flush=True)
-if sys.argv[3] == "close":
+if sys.argv[3] in ("close", "close-broken"):
     robot.drive_direct(150, 150)
     time.sleep(0.2)
+    if sys.argv[3] == "close-broken":  # the port fails under the driver: its stop cannot go
+        os.close(robot._serial.fileno())  # (and closed at once, before any reconnect)
     robot.close()
     print("closed", flush=True)
     time.sleep(60)
@@ -118,16 +120,28 @@ def test_a_clean_close_disarms_the_guard_without_touching_the_robot(served):
     assert app.stderr is not None and "stop guard" not in app.stderr.read()
 
 
-def test_a_guard_that_cannot_reach_the_robot_says_so(capfd):
+def test_a_close_that_could_not_stop_the_robot_leaves_the_stop_to_the_guard(served):
+    port, status = served
+    app = _app(port, True, "close-broken")
+    try:
+        assert app.stdout is not None
+        assert app.stdout.readline().strip() == "guard armed"
+        assert app.stdout.readline().strip() == "closed"
+        after = _wait_for(status, lambda s: s["wheels_mm_s"] == [0, 0], timeout_s=3.0)
+    finally:
+        app.kill()
+        app.wait()
+    assert after["wheels_mm_s"] == [0, 0] and after["mode"] == oi.MODE_PASSIVE
+    assert app.stderr is not None and "stop sent to the robot" in app.stderr.read()
+
+
+def test_a_guard_that_cannot_open_the_port_never_says_it_is_armed(caplog):
     guard = StopGuard("/dev/affecta-no-such-port", 115200)
-    assert guard.arm() and guard.armed
-    process = guard.process
-    assert process is not None and process.stdin is not None
-    process.stdin.close()  # as when the app dies: end of file, no "bye"
-    assert process.wait(timeout=10) == 1
-    guard.process = None
-    err = capfd.readouterr().err
-    assert "the robot on /dev/affecta-no-such-port could not be stopped" in err
+    with caplog.at_level("WARNING"):
+        assert not guard.arm()
+    assert not guard.armed
+    assert "did not arm (cannot open /dev/affecta-no-such-port" in caplog.text
+    assert "a SIGKILL would leave the robot driving" in caplog.text
 
 
 def test_the_real_robot_is_guarded_unless_switched_off_and_the_simulated_one_never(served):

@@ -279,50 +279,6 @@ class SensorState:
         return max(0.0, min(1.0, self.battery_charge_mah / self.battery_capacity_mah))
 
 
-#: Drive Direct (0, 0) this many times before the stop sequence of :func:`stop_robot`: a
-#: command the dead process had half written (a song is the longest the driver sends, 35
-#: bytes) takes its missing data bytes from these, and the whole ones after it stop the
-#: wheels whatever it was (a zero byte is no opcode: the robot skips it).
-STOP_REPEATS = 8
-
-
-def stop_sequence() -> bytes:
-    """The bytes that stop a Create 2 whatever its driver was doing (see :data:`STOP_REPEATS`):
-    wheels to zero, the stream paused, Start (Passive mode: actuators off, it charges)."""
-    return oi.drive_direct(0, 0) * STOP_REPEATS + oi.pause_resume_stream(False) + oi.start()
-
-
-def stop_robot(url: str, baudrate: int = 115200, *, brc_wake: bool = False) -> int:
-    """Stop a Create 2 whose driver died: wheels to zero, stream paused, Passive mode.
-
-    For the moment after the app's process is gone without closing the port (SIGKILL, a
-    crash in C code, the watchdog's abort): the OI has no timeout, so the robot would keep
-    the last drive command until something else is sent. systemd runs this from the unit's
-    ``ExecStopPost=`` (``affecta stop-base``) before it restarts the service. It opens the
-    port without the driver's handshake (nothing is waited for, nothing read), writes and
-    drains the stop, and closes; returns the bytes written. OSError (pyserial's
-    SerialException is one) when the port cannot be opened or written.
-    """
-    import serial
-
-    from app.hardware import protocol_sim
-
-    protocol_sim.install()
-    port = serial.serial_for_url(
-        url, do_not_open=True, baudrate=baudrate, timeout=0, write_timeout=1.0
-    )
-    if brc_wake:
-        port.rts = False  # (BRC high: do not pulse the robot awake or asleep)
-    port.open()
-    try:
-        data = stop_sequence()
-        port.write(data)
-        port.flush()
-        return len(data)
-    finally:
-        port.close()
-
-
 def motion_allowed(left_mm_s: int, right_mm_s: int, hazard: str | None) -> bool:
     """Whether wheel speeds may run under ``hazard``.
 
@@ -604,20 +560,22 @@ class Roomba:
             thread.join(timeout=1.0)
         with self._lock:
             self._thread = None
+            stopped = False
             if self._link_state == "up" and self._serial is not None:
                 try:
                     self._serial.write(
                         oi.drive_direct(0, 0) + oi.pause_resume_stream(False) + oi.start()
                     )
                     self._serial.flush()
+                    stopped = True
                 except (OSError, ValueError) as exc:
                     log.warning("base: could not stop the robot on close: %s", exc)
             self._commanded = (0, 0)
             self._close_port()
             self._link_state = "closed"
         guard, self._guard = self._guard, None
-        if guard is not None:  # the robot was stopped above: nothing is left to guard
-            guard.release()
+        if guard is not None:  # stopped above, or (link down) the guard tries on a fresh port
+            guard.release(stopped=stopped)
 
     def __enter__(self) -> Roomba:
         return self.open()

@@ -1215,6 +1215,8 @@ class SimRoomba:
     def _execute(self, op: int, args: bytes) -> None:
         if op == oi.QUERY_LIST:  # first: a polled driver asks every tick
             ids = tuple(args[1:])
+            if not ids:  # [149, 0]: asks for nothing, gets nothing
+                return
             self._last_query = (bytes([op]) + args, args, ids)
             self._answer(ids)
             return  # (a query changes nothing the safe-mode check looks at)

@@ -12,7 +12,7 @@ nothing of the app, so it costs milliseconds and a few MB) with a pipe to it. Th
 blocks reading that pipe. A clean close writes ``bye`` and the child exits without a byte to
 the robot. When the app's process dies in any way, the kernel closes the pipe's other end,
 the child reads end-of-file instead, opens the serial port and sends
-:func:`~app.hardware.roomba.stop_sequence`. The child ignores SIGINT and SIGTERM and runs in
+:func:`~app.emergency_stop.stop_sequence`. The child ignores SIGINT and SIGTERM and runs in
 its own session, so Ctrl-C in the terminal or a signal to the process group cannot take it
 down before the app it guards.
 """
@@ -27,33 +27,54 @@ import threading
 log = logging.getLogger(__name__)
 
 #: What the guard process runs (argv: url, baud rate, "1" to hold RTS low, the stop as hex).
+#: It imports pyserial and opens the port *before* it says "armed", so a guard that could
+#: not stop anything never reports itself armed, and once the app is gone only a write is
+#: left to do (about a millisecond: under systemd, the rest of the service's processes are
+#: killed as soon as its main process has died). A write that fails on the open port (the
+#: adapter was unplugged and came back) is tried once more on a freshly opened one.
 GUARD_PROGRAM = r"""
 import signal, sys
 signal.signal(signal.SIGINT, signal.SIG_IGN)
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
 url, baudrate, hold_rts = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
 stop = bytes.fromhex(sys.argv[4])
-sys.stdout.write("armed\n")
-sys.stdout.flush()
-word = sys.stdin.buffer.read()
-if word == b"bye":
-    sys.exit(0)
-try:
-    import serial
+
+def opened():
     port = serial.serial_for_url(
         url, do_not_open=True, baudrate=baudrate, timeout=0, write_timeout=1.0
     )
     if hold_rts:
         port.rts = False
     port.open()
+    return port
+
+try:
+    import serial
+    port = opened()
+except Exception as exc:
+    sys.stdout.write(f"cannot open {url}: {exc}\n")
+    sys.exit(1)
+sys.stdout.write("armed\n")
+sys.stdout.flush()
+word = sys.stdin.buffer.read()
+if word == b"bye":
+    sys.exit(0)
+for attempt in (1, 2):
     try:
+        if attempt == 2:
+            port = opened()
         port.write(stop)
         port.flush()
-    finally:
-        port.close()
-except Exception as exc:
+        break
+    except Exception as exc:
+        problem = exc
+        try:
+            port.close()
+        except Exception:
+            pass
+else:
     print(
-        f"affecta stop guard: the app died; the robot on {url} could not be stopped: {exc}",
+        f"affecta stop guard: the app died; the robot on {url} could not be stopped: {problem}",
         file=sys.stderr,
     )
     sys.exit(1)
@@ -80,7 +101,7 @@ class StopGuard:
     def arm(self) -> bool:
         """Start the guard process; whether it is armed. A guard that cannot start is logged
         as a warning (the robot runs unguarded against SIGKILL), never an error."""
-        from app.hardware.roomba import stop_sequence
+        from app.emergency_stop import raw_port, stop_sequence
 
         if self.armed:
             return True
@@ -89,7 +110,7 @@ class StopGuard:
             "-I",
             "-c",
             GUARD_PROGRAM,
-            self.url,
+            raw_port(self.url),
             str(self.baudrate),
             "1" if self.brc_wake else "0",
             stop_sequence().hex(),
@@ -109,21 +130,25 @@ class StopGuard:
         if ready != b"armed\n":
             process.kill()
             process.wait()
-            log.warning("stop guard for %s did not arm (%r): a SIGKILL would leave the robot "
-                        "driving", self.url, ready)  # fmt: skip
+            why = ready.decode(errors="replace").strip() or "no answer"
+            log.warning("stop guard for %s did not arm (%s): a SIGKILL would leave the robot "
+                        "driving", self.url, why)  # fmt: skip
             return False
         self.process = process
         log.debug("stop guard armed for %s (pid %d)", self.url, process.pid)
         return True
 
-    def release(self, timeout_s: float = 2.0) -> None:
-        """Disarm: the guard exits without a byte to the robot. Idempotent."""
+    def release(self, *, stopped: bool = True, timeout_s: float = 2.0) -> None:
+        """Disarm. ``stopped``: the caller has stopped the robot itself, and the guard exits
+        without a byte to it; else (the driver's own stop could not be written) the guard
+        sends its stop now, on a port of its own. Idempotent."""
         process, self.process = self.process, None
         if process is None:
             return
         assert process.stdin is not None
         try:
-            process.stdin.write(b"bye")
+            if stopped:
+                process.stdin.write(b"bye")
             process.stdin.close()
         except OSError:  # it is gone already
             pass

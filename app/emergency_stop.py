@@ -1,0 +1,136 @@
+"""Stop a Create 2 that a dead app left driving: ``affecta stop-base`` and the stop guard.
+
+The app stops the wheels on every way out it sees. A SIGKILL, the systemd watchdog's abort or
+a crash inside C code gives it no chance, and the Open Interface has no timeout: the robot
+keeps its last drive command until it hears another. This module opens the robot's serial
+port without the driver's handshake (nothing waited for, nothing read) and sends
+:func:`stop_sequence`. The service's ``ExecStopPost=`` runs it as ``affecta stop-base``, and
+the driver's stop guard (:mod:`app.hardware.stop_guard`) sends the same bytes.
+
+It imports nothing heavy (no numpy, no OpenCV, none of the other commands: the CLI calls
+:func:`main` before it builds its parser) because it runs while the robot may be moving:
+about 0.15 s from start to the stop on this x86 VM, where the full CLI takes 0.6 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import urllib.parse
+from collections.abc import Sequence
+
+#: Zero bytes first. A command the dead process had half written takes the bytes it still
+#: lacks from whatever comes next: the longest the driver sends are a song (35 bytes) and its
+#: query list or stream request (27). As a length, a zero asks for nothing more; as a speed
+#: or a packet id it is harmless (packet 0 is a sensor group); as an opcode it is skipped
+#: (the Create 2 has no opcode 0). So after these every command has ended, whatever it was.
+PADDING = 64
+#: The opcodes, as literals so this module needs nothing of ``app.hardware`` (a test checks
+#: them against :mod:`app.hardware.oi`): Drive Direct (145), Pause/Resume Stream (150), Start.
+_DRIVE_DIRECT_ZERO = bytes([145, 0, 0, 0, 0])
+_PAUSE_STREAM = bytes([150, 0])
+_START = bytes([128])
+
+
+def stop_sequence() -> bytes:
+    """Zeros (see :data:`PADDING`), wheels to zero twice, the stream paused, Start (Passive
+    mode: actuators off, the robot charges on its dock)."""
+    return bytes(PADDING) + _DRIVE_DIRECT_ZERO * 2 + _PAUSE_STREAM + _START
+
+
+def raw_port(url: str) -> str:
+    """The port under a ``spy://`` URL (opening the spy again would truncate its wire log,
+    the record of what just happened); any other URL as it is."""
+    if not url.startswith("spy://"):
+        return url
+    parts = urllib.parse.urlsplit(url)
+    return parts.path or parts.netloc
+
+
+def stop_robot(url: str, baudrate: int = 115200, *, brc_wake: bool = False) -> int:
+    """Open ``url``, write :func:`stop_sequence`, drain it, close; the bytes written.
+
+    OSError (pyserial's SerialException is one) when the port cannot be opened or written,
+    ValueError for a URL or baud rate pyserial refuses.
+    """
+    import serial
+
+    if url.startswith("sim://"):
+        from app.hardware import protocol_sim  # (in-process simulated robots, for tests)
+
+        protocol_sim.install()
+    port = serial.serial_for_url(
+        raw_port(url), do_not_open=True, baudrate=baudrate, timeout=0, write_timeout=1.0
+    )
+    if brc_wake:
+        port.rts = False  # (BRC high: do not pulse the robot awake or asleep)
+    port.open()
+    try:
+        data = stop_sequence()
+        port.write(data)
+        port.flush()
+        return len(data)
+    finally:
+        port.close()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``stop-base``'s options (the CLI's parser and :func:`main`'s share them)."""
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=argparse.SUPPRESS,
+        help="TOML config file (default: $AFFECTA_CONFIG, else built-in defaults)",
+    )
+    parser.add_argument(
+        "--port",
+        metavar="URL",
+        help="serial port or pyserial URL (default: [robot] port of the config)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Send the stop to the config's robot (or ``--port``); raises UserError when it
+    cannot be sent."""
+    from app.cli import UserError
+    from app.config import load_config
+
+    config = load_config(getattr(args, "config", None))
+    robot = config.robot
+    if args.port is None and robot.backend != "roomba":
+        print("affecta: the config's robot is the simulated one: it stops with its process")
+        return 0
+    url = args.port if args.port is not None else robot.port
+    try:
+        written = stop_robot(url, robot.baudrate, brc_wake=robot.brc_wake)
+    except (OSError, ValueError) as exc:  # (a bad URL or baud rate is a ValueError)
+        raise UserError(
+            f"cannot send the stop to the robot on {url}: {exc} (if its cable is out or it is "
+            "off, it may still be moving: press its Clean button or lift it)"
+        ) from None
+    print(f"affecta: stop sent to the robot on {url} ({written} bytes): wheels stopped, Passive")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``affecta stop-base ARGS`` without the rest of the CLI (see the module docstring)."""
+    from app.cli import UserError
+    from app.config import ConfigError
+
+    parser = argparse.ArgumentParser(
+        prog="affecta stop-base", description="stop the robot's wheels and leave Passive mode"
+    )
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"affecta: config error: {exc}", file=sys.stderr)
+        return 2
+    except UserError as exc:
+        print(f"affecta: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
