@@ -101,6 +101,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if handler is None:
         parser.print_help()
         return 2
+    return call_handler(handler, args)
+
+
+def call_handler(handler: Handler, args: argparse.Namespace) -> int:
+    """Run a command's handler; the errors a user can fix become one line and status 2."""
     try:
         return handler(args)
     except ConfigError as exc:

@@ -114,22 +114,13 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``affecta stop-base ARGS`` without the rest of the CLI (see the module docstring)."""
-    from app.cli import UserError
-    from app.config import ConfigError
+    from app.cli import call_handler
 
     parser = argparse.ArgumentParser(
         prog="affecta stop-base", description="stop the robot's wheels and leave Passive mode"
     )
     add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"affecta: config error: {exc}", file=sys.stderr)
-        return 2
-    except UserError as exc:
-        print(f"affecta: {exc}", file=sys.stderr)
-        return 2
+    return call_handler(run, parser.parse_args(argv))
 
 
 if __name__ == "__main__":  # pragma: no cover
