@@ -6,16 +6,19 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
 import time
+import tty
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from roomba_fixtures import roomba_sim_on_a_pty
 
+from app.emergency_stop import stop_sequence
 from app.hardware import oi
 from app.hardware.stop_guard import StopGuard
 
@@ -167,3 +170,33 @@ def test_the_real_robot_is_guarded_unless_switched_off_and_the_simulated_one_nev
         finally:
             robot.close()
         assert robot.base._guard is None  # released with the robot
+
+
+def test_a_forked_child_does_not_keep_the_guard_waiting():
+    master, slave = os.openpty()  # a bare pty as the robot's port: what arrives is read back
+    try:
+        tty.setraw(slave)
+        guard = StopGuard(os.ttyname(slave), 115200)
+        assert guard.arm()
+        process = guard.process
+        assert process is not None and process.stdin is not None
+        child = os.fork()
+        if child == 0:  # a fork without exec, as multiprocessing's fork start method makes
+            time.sleep(5)
+            os._exit(0)
+        try:
+            process.stdin.close()  # the app's end goes, as when it dies; the child's is closed
+            guard.process = None
+            got = b""
+            deadline = time.monotonic() + 3.0
+            while len(got) < len(stop_sequence()) and time.monotonic() < deadline:
+                if select.select([master], [], [], 0.1)[0]:
+                    got += os.read(master, 4096)
+            assert got == stop_sequence()  # at once, not after the child's 5 s
+            assert process.wait(timeout=3) == 0
+        finally:
+            os.kill(child, signal.SIGKILL)
+            os.waitpid(child, 0)
+    finally:
+        os.close(master)
+        os.close(slave)

@@ -46,11 +46,14 @@ from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.clock import Clock, MonotonicClock
 from app.hardware import oi
 from app.hardware.errors import HardwareError
+
+if TYPE_CHECKING:
+    from app.hardware.stop_guard import StopGuard
 
 log = logging.getLogger(__name__)
 
@@ -469,7 +472,7 @@ class Roomba:
         #: The dead man's switch (:mod:`app.hardware.stop_guard`) armed while the driver is
         #: open, when asked for and the port is one another process can open.
         self.stop_guard = stop_guard and not url.startswith(_IN_PROCESS_URLS)
-        self._guard: Any = None
+        self._guard: StopGuard | None = None
         self._parser: oi.StreamParser | oi.QueryParser = (
             oi.StreamParser(packets) if sensing == "stream" else oi.QueryParser(packets)
         )
@@ -574,7 +577,7 @@ class Roomba:
             self._close_port()
             self._link_state = "closed"
         guard, self._guard = self._guard, None
-        if guard is not None:  # stopped above, or (link down) the guard tries on a fresh port
+        if guard is not None:  # stopped above; else (the link was down) the guard sends its stop
             guard.release(stopped=stopped)
 
     def __enter__(self) -> Roomba:

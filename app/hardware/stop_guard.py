@@ -20,9 +20,11 @@ down before the app it guards.
 from __future__ import annotations
 
 import logging
+import os
 import subprocess
 import sys
 import threading
+import weakref
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +87,22 @@ print(f"affecta stop guard: the app died; stop sent to the robot on {url}", file
 ARM_TIMEOUT_S = 10.0
 
 
+#: The guards armed in this process (see :func:`_after_fork_in_child`).
+_ARMED: weakref.WeakSet[StopGuard] = weakref.WeakSet()
+
+
+def _after_fork_in_child() -> None:
+    """A child forked without exec must not hold a guard's pipe: the guard would wait for the
+    child too, and not fire when the app dies. Its copy is closed (the app's stays open)."""
+    for guard in list(_ARMED):
+        process, guard.process = guard.process, None
+        if process is not None and process.stdin is not None:
+            process.stdin.close()
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 class StopGuard:
     """Arms a guard process for the robot on ``url``; :meth:`release` disarms it."""
 
@@ -135,6 +153,7 @@ class StopGuard:
                         "driving", self.url, why)  # fmt: skip
             return False
         self.process = process
+        _ARMED.add(self)
         log.debug("stop guard armed for %s (pid %d)", self.url, process.pid)
         return True
 
@@ -143,6 +162,7 @@ class StopGuard:
         without a byte to it; else (the driver's own stop could not be written) the guard
         sends its stop now, on a port of its own. Idempotent."""
         process, self.process = self.process, None
+        _ARMED.discard(self)
         if process is None:
             return
         assert process.stdin is not None
