@@ -15,6 +15,7 @@ about 0.15 s from start to the stop on this x86 VM, where the full CLI takes 0.6
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import urllib.parse
 from collections.abc import Sequence
@@ -95,6 +96,11 @@ def run(args: argparse.Namespace) -> int:
     from app.cli import UserError
     from app.config import load_config
 
+    if os.environ.get("SERVICE_RESULT") == "success":
+        # systemd's ExecStopPost after a clean stop: the app stopped the robot itself, and
+        # every opening of the port is one more chance to pulse BRC on an RTS-wired adapter
+        print("affecta: the service ended cleanly (SERVICE_RESULT=success): nothing to stop")
+        return 0
     config = load_config(getattr(args, "config", None))
     robot = config.robot
     if args.port is None and robot.backend != "roomba":

@@ -116,6 +116,20 @@ def test_stop_base_starts_without_the_rest_of_the_command_line():
     assert "cannot send the stop" in done.stderr
 
 
+def test_after_a_clean_service_stop_the_port_is_left_alone(robot, monkeypatch, capsys):
+    sim, url, clock = robot
+    _left_driving(url, clock)  # (as if: the point is that nothing is written)
+    commands = len(sim.command_log)
+    monkeypatch.setenv("SERVICE_RESULT", "success")  # what systemd sets after a clean stop
+    assert main(["stop-base", "--port", url]) == 0
+    assert len(sim.command_log) == commands and sim.wheel_velocities == (150, 150)
+    assert "ended cleanly" in capsys.readouterr().out
+    monkeypatch.setenv("SERVICE_RESULT", "signal")  # killed: the stop goes out
+    assert main(["stop-base", "--port", url]) == 0
+    clock.advance(0.1)
+    assert sim.wheel_velocities == (0, 0)
+
+
 def test_an_unreachable_robot_is_a_clear_error(capsys):
     status = main(["stop-base", "--port", "/dev/affecta-no-such-port"])
     assert status == 2
