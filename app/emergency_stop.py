@@ -77,12 +77,9 @@ def stop_robot(url: str, baudrate: int = 115200, *, brc_wake: bool = False) -> i
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``stop-base``'s options (the CLI's parser and :func:`main`'s share them)."""
-    parser.add_argument(
-        "--config",
-        metavar="FILE",
-        default=argparse.SUPPRESS,
-        help="TOML config file (default: $AFFECTA_CONFIG, else built-in defaults)",
-    )
+    from app.cli import add_config_option
+
+    add_config_option(parser)
     parser.add_argument(
         "--port",
         metavar="URL",
