@@ -39,7 +39,10 @@ def test_the_check_after_a_kill_sees_a_measurement_that_went_missing(tmp_path):
 def test_sigterm_stops_the_wheels_closes_the_store_and_says_so(tmp_path):
     result = process.signal_run(signal.SIGTERM, seed=13, workdir=tmp_path)
     assert result.ok, result.problems + result.data.problems
-    assert result.worst_latency_s is not None and result.worst_latency_s <= result.bound_s
+    # within one tick, as the campaign judges it: two clock readings apart, so float error
+    # (seen: 0.10000000000002274 s against the 0.1 s bound) is not lateness
+    assert result.worst_latency_s is not None
+    assert result.worst_latency_s <= result.bound_s + 1e-6
     assert result.recoveries == 1  # a clean run resumed the store afterwards
     assert process.INTERRUPTED in (tmp_path / "err.txt").read_text()
 
