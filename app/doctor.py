@@ -204,6 +204,59 @@ def check_robot(config: Config, *, wait_s: float = 1.0, clock: Clock | None = No
     )
 
 
+def check_stop_guard(config: Config) -> Check:
+    """The real robot's stop guard arms: a killed app would still have the robot stopped.
+
+    Arms one on the robot's port and releases it at once (it sends nothing then). On the
+    simulated robot, or with ``[robot] stop_guard = false``, there is nothing to arm.
+    """
+    from app.hardware.stop_guard import StopGuard
+
+    name = "stop guard"
+    cfg = config.robot
+    if cfg.backend != "roomba":
+        return Check(name, True, "simulated robot: it stops with the app's process")
+    if not cfg.stop_guard:
+        return Check(
+            name,
+            True,
+            "off ([robot] stop_guard = false): a killed app run by hand leaves the robot driving "
+            "until `affecta stop-base` (the service runs that itself)",
+        )
+    guard = StopGuard(cfg.port, cfg.baudrate, brc_wake=cfg.brc_wake)
+    with _warnings_kept() as warnings:
+        armed = guard.arm()
+    guard.release()
+    if not armed:
+        why = warnings[-1] if warnings else "it did not start"
+        return Check(
+            name,
+            False,
+            why,
+            "the guard runs `python -I` with this venv's interpreter: pyserial must be installed "
+            "in the venv itself, and the port readable and writable by this user",
+        )
+    return Check(name, True, f"arms on {cfg.port}: a killed app still leaves the robot stopped")
+
+
+@contextmanager
+def _warnings_kept() -> Iterator[list[str]]:
+    """The stop guard's warnings while the block runs (it logs why it did not arm)."""
+    kept: list[str] = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            kept.append(record.getMessage())
+
+    handler = _Keep(logging.WARNING)
+    logger = logging.getLogger("app.hardware.stop_guard")
+    logger.addHandler(handler)
+    try:
+        yield kept
+    finally:
+        logger.removeHandler(handler)
+
+
 def check_camera(config: Config, *, timeout_s: float = 3.0, clock: Clock | None = None) -> Check:
     """The camera delivers frames: open it and wait up to ``timeout_s`` for one."""
     from app.hardware.camera import OpenCVCamera, SimCamera
@@ -541,10 +594,10 @@ def run_checks(
     checks = [_guarded("serial port", lambda: check_serial_port(config))]
     if checks[0].ok:
         checks.append(_guarded("robot", lambda: check_robot(config, wait_s=wait_s)))
+        checks.append(_guarded("stop guard", lambda: check_stop_guard(config)))
     else:
-        checks.append(
-            Check("robot", False, "not tried: the serial port is not usable", "see above")
-        )
+        not_tried = "not tried: the serial port is not usable"
+        checks += [Check(name, False, not_tried, "see above") for name in ("robot", "stop guard")]
     checks += [
         _guarded("camera", lambda: check_camera(config)),
         _guarded("microphone", lambda: check_microphone(config)),

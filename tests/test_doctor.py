@@ -75,6 +75,7 @@ def test_json_lists_every_check(capsys):
         "config",
         "serial port",
         "robot",
+        "stop guard",
         "camera",
         "microphone",
         "voice",
@@ -94,9 +95,10 @@ def test_missing_port_fails_with_the_by_id_and_dialout_fix(tmp_path, capsys):
     fix = serial.split("fix:", 1)[1]
     assert "/dev/serial/by-id" in fix and "dialout" in fix
     assert line_of(lines, "robot").startswith("✗ robot: not tried")
+    assert line_of(lines, "stop guard").startswith("✗ stop guard: not tried")
     # The devices that are fine still get checked and pass.
     assert line_of(lines, "camera").startswith("✓") and line_of(lines, "plugins").startswith("✓")
-    assert lines[-1] == "2 of 8 check(s) failed"
+    assert lines[-1] == "3 of 9 check(s) failed"
     assert "Traceback" not in err
 
 
@@ -121,9 +123,32 @@ def test_robot_served_by_roomba_sim_answers_and_is_left_passive(tmp_path, capsys
         assert "present, read/write allowed" in line_of(lines, "serial port")
         robot = line_of(lines, "robot")
         assert f"answers on {port}" in robot and "OI mode safe" in robot
+        assert f"arms on {port}" in line_of(lines, "stop guard")
         time.sleep(0.1)  # the simulator writes its status every 20 ms
         final = json.loads(status.read_text())
         assert final["mode"] == oi.MODE_PASSIVE and final["wheels_mm_s"] == [0, 0]
+
+
+def test_a_stop_guard_that_cannot_arm_is_a_failed_check_with_its_reason(monkeypatch):
+    from app.hardware import stop_guard
+
+    monkeypatch.setattr(stop_guard, "GUARD_PROGRAM", "import sys; sys.exit(3)")  # dies at once
+    master, slave = os.openpty()
+    try:
+        config = config_from_dict({"robot": {"backend": "roomba", "port": os.ttyname(slave)}})
+        check = doctor.check_stop_guard(config)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert not check.ok
+    assert "did not arm" in check.detail and "pyserial must be installed" in check.fix
+
+
+def test_the_stop_guard_check_says_when_there_is_nothing_to_arm():
+    assert "stops with the app" in doctor.check_stop_guard(Config()).detail
+    off = config_from_dict({"robot": {"backend": "roomba", "stop_guard": False}})
+    check = doctor.check_stop_guard(off)
+    assert check.ok and "affecta stop-base" in check.detail
 
 
 def test_a_port_where_nothing_answers_says_to_wake_the_robot():
