@@ -224,37 +224,17 @@ def check_stop_guard(config: Config) -> Check:
             "until `affecta stop-base` (the service runs that itself)",
         )
     guard = StopGuard(cfg.port, cfg.baudrate, brc_wake=cfg.brc_wake)
-    with _warnings_kept() as warnings:
-        armed = guard.arm()
+    armed = guard.arm()
     guard.release()
     if not armed:
-        why = warnings[-1] if warnings else "it did not start"
         return Check(
             name,
             False,
-            why,
+            guard.problem or "it did not arm",
             "the guard runs `python -I` with this venv's interpreter: pyserial must be installed "
             "in the venv itself, and the port readable and writable by this user",
         )
     return Check(name, True, f"arms on {cfg.port}: a killed app still leaves the robot stopped")
-
-
-@contextmanager
-def _warnings_kept() -> Iterator[list[str]]:
-    """The stop guard's warnings while the block runs (it logs why it did not arm)."""
-    kept: list[str] = []
-
-    class _Keep(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            kept.append(record.getMessage())
-
-    handler = _Keep(logging.WARNING)
-    logger = logging.getLogger("app.hardware.stop_guard")
-    logger.addHandler(handler)
-    try:
-        yield kept
-    finally:
-        logger.removeHandler(handler)
 
 
 def check_camera(config: Config, *, timeout_s: float = 3.0, clock: Clock | None = None) -> Check:

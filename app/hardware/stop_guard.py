@@ -111,6 +111,8 @@ class StopGuard:
         self.baudrate = baudrate
         self.brc_wake = brc_wake
         self.process: subprocess.Popen[bytes] | None = None
+        #: Why the last :meth:`arm` did not arm (None once it did).
+        self.problem: str | None = None
 
     @property
     def armed(self) -> bool:
@@ -141,21 +143,25 @@ class StopGuard:
                 start_new_session=True,  # not in the terminal's process group: Ctrl-C is ours
             )
         except OSError as exc:
-            log.warning("stop guard for %s not started (%s): a SIGKILL would leave the robot "
-                        "driving", self.url, exc)  # fmt: skip
-            return False
+            return self._not_armed(f"not started ({exc})")
         ready = _readline_within(process, ARM_TIMEOUT_S)
         if ready != b"armed\n":
             process.kill()
             process.wait()
             why = ready.decode(errors="replace").strip() or "no answer"
-            log.warning("stop guard for %s did not arm (%s): a SIGKILL would leave the robot "
-                        "driving", self.url, why)  # fmt: skip
-            return False
+            return self._not_armed(f"did not arm ({why})")
         self.process = process
+        self.problem = None
         _ARMED.add(self)
         log.debug("stop guard armed for %s (pid %d)", self.url, process.pid)
         return True
+
+    def _not_armed(self, problem: str) -> bool:
+        self.problem = (
+            f"stop guard for {self.url} {problem}: a SIGKILL would leave the robot driving"
+        )
+        log.warning("%s", self.problem)
+        return False
 
     def release(self, *, stopped: bool = True, timeout_s: float = 2.0) -> None:
         """Disarm. ``stopped``: the caller has stopped the robot itself, and the guard exits
