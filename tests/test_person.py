@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from importlib import resources
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -222,3 +223,82 @@ def test_recheck_zero_searches_every_look() -> None:
     detector = HaarPersonDetector(clock=clock, frame_width=400, recheck_s=0.0)
     _watch(detector, camera, clock, 5.0)
     assert detector.looks == 10 and detector.unchanged == 0
+
+
+def test_detectors_of_one_process_load_the_cascade_file_once(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import app.hardware.person as person
+
+    loads: list[str | None] = []
+    real_load = person._load_cascade
+
+    def counting_load(path: str | None) -> object:
+        loads.append(path)
+        return real_load(path)
+
+    monkeypatch.setattr(person, "_shared", {})
+    monkeypatch.setattr(person, "_load_cascade", counting_load)
+    frame = SimCamera(PAPER_ROOMS["4x4"], VirtualClock(), seed=1)
+    frame.scene.person = PersonView(1.0)
+    image = frame.read()
+    first = HaarPersonDetector(clock=VirtualClock(), min_interval_s=0)
+    second = HaarPersonDetector(clock=VirtualClock(), min_interval_s=0)
+    assert loads == [None]
+    assert first.detect(image).faces == second.detect(image).faces
+    assert first.detect(image).present
+
+
+def test_a_cascade_that_fails_to_load_is_tried_again(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import app.hardware.person as person
+    from app.hardware.errors import HardwareError
+
+    monkeypatch.setattr(person, "_shared", {})
+    missing = str(tmp_path / "nothing.xml")
+    for _ in range(2):
+        with pytest.raises(HardwareError, match="cannot load the face cascade"):
+            HaarPersonDetector(clock=VirtualClock(), cascade=missing)
+    assert person._shared == {}
+
+
+def test_two_threads_never_search_with_one_cascade_at_once(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import threading
+
+    import app.hardware.person as person
+
+    inside = 0
+    most = 0
+    calls = 0
+    count = threading.Lock()
+
+    class Recording:
+        """A cascade that notes how many threads are inside ``detectMultiScale``."""
+
+        def detectMultiScale(self, gray: np.ndarray, **kwargs: object) -> tuple[()]:
+            nonlocal inside, most, calls
+            with count:
+                calls += 1
+                inside += 1
+                most = max(most, inside)
+            time.sleep(0.01)
+            with count:
+                inside -= 1
+            return ()
+
+    monkeypatch.setattr(person, "_shared", {None: person._SharedCascade(Recording())})
+    detector = HaarPersonDetector(clock=VirtualClock(), min_interval_s=0)
+    image = np.zeros((240, 320, 3), np.uint8)
+    threads = [
+        threading.Thread(target=lambda: [detector.detect(image) for _ in range(5)])
+        for _ in range(3)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == 15
+    assert most == 1

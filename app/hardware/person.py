@@ -64,6 +64,41 @@ def _load_cascade(path: str | None) -> Any:
     return cascade
 
 
+class _SharedCascade:
+    """One loaded cascade file, shared by every detector of the process, behind a lock.
+
+    Parsing the cascade's XML takes tens of milliseconds, and the simulation builds a
+    detector for every session (five per ``affecta experiment`` run, a thousand in a
+    100-seed repeat), so a file is loaded once per process. OpenCV does not promise that one
+    ``CascadeClassifier`` may search in two threads at once, and a detector's worker thread
+    and a caller of :meth:`HaarPersonDetector.detect` can do just that; the lock makes them
+    take turns.
+    """
+
+    def __init__(self, cascade: Any) -> None:
+        self._cascade = cascade
+        self._lock = threading.Lock()
+
+    def detect(self, gray: np.ndarray, **kwargs: Any) -> Any:
+        with self._lock:
+            return self._cascade.detectMultiScale(gray, **kwargs)
+
+
+_shared: dict[str | None, _SharedCascade] = {}
+_shared_lock = threading.Lock()
+
+
+def shared_cascade(path: str | None = None) -> _SharedCascade:
+    """The process's :class:`_SharedCascade` for ``path`` (None: OpenCV's frontal face),
+    loaded on first use; a file that fails to load is not remembered, so a fixed one loads
+    on the next try."""
+    with _shared_lock:
+        found = _shared.get(path)
+        if found is None:
+            found = _shared[path] = _SharedCascade(_load_cascade(path))
+        return found
+
+
 def _nested(inner: tuple[int, int, int, int], outer: tuple[int, int, int, int]) -> bool:
     """True when ``outer`` is a much larger box around ``inner``'s centre (a false positive
     the cascade sometimes fires on a head and shoulders around a face it also found)."""
@@ -113,7 +148,7 @@ class HaarPersonDetector:
         if change_threshold <= 0:
             raise ValueError(f"change_threshold must be > 0, got {change_threshold}")
         focal_length_px(frame_width, hfov_deg)  # validates hfov_deg
-        self._cascade = _load_cascade(cascade)
+        self._cascade = shared_cascade(cascade)
         self._clock = clock if clock is not None else MonotonicClock()
         self.frame_width = frame_width
         self.min_interval_s = min_interval_s
@@ -160,7 +195,7 @@ class HaarPersonDetector:
             size = (self.frame_width, max(1, round(height * scale)))
             small = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
         gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
-        found = self._cascade.detectMultiScale(
+        found = self._cascade.detect(
             gray,
             scaleFactor=self.scale_factor,
             minNeighbors=self.min_neighbors,
