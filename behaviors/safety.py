@@ -11,6 +11,10 @@ tree aware of it and recovers:
   motion meanwhile), then back off and turn away as for a bump (after a cliff);
 * **stale sensors / link down**: stop and hold until frames flow again; no motion.
 
+A back-off once owed is owed until the turn away is done: a short stall or a dropped link
+in the middle of a recovery holds the robot, and once frames flow again the guard backs off
+and turns away from the start, rather than hand a robot still at the wall back to the task.
+
 While time of drive measures (``BUMPS_HANDLED`` on the blackboard) a bump is not a hazard but
 the measurement itself: the sampler stops, backs off and turns away on its own, so the guard
 lets it be (and still publishes the ``safety`` event). Cliffs, drops and a dead link pre-empt
@@ -49,6 +53,8 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
         self._unsubscribe: Any = None
         self._phase = "clear"  # clear | hold | reverse | turn
         self._reason = ""
+        # the bump, cliff or wheel drop whose back-off and turn are still to be done
+        self._owed: str | None = None
         self._until = 0.0
         self._turn_from = 0.0
         self._turn_by = 0.0
@@ -93,8 +99,9 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             base.stop()
             return Status.RUNNING
         if self._phase == "hold":
-            # the hazard cleared: after a cliff or wheel drop back off first
-            if self._reason in ("cliff", "wheel-drop", "bump"):
+            # the hazard cleared: after a bump, cliff or wheel drop back off first, even when
+            # the hold that just ended was a stall in the middle of that recovery
+            if self._owed is not None:
                 self._begin_reverse(now)
             else:
                 self._clear(now)
@@ -159,7 +166,8 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
         except MotionRefused as exc:
             # a cliff behind, a dead link: hold still; the next tick sees why and waits
             base.stop()
-            log.warning("safety: recovery motion refused (%s); holding", exc.reason)
+            if exc.reason != self._reason:  # (a stall refuses every try: say it once)
+                log.warning("safety: recovery motion refused (%s); holding", exc.reason)
             self._enter("hold", exc.reason, now)
             return Status.RUNNING
         return Status.RUNNING
@@ -172,8 +180,13 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
         robot.base.stop()
         robot.antenna.stop()
         if self._phase == "clear":
-            self.handled[reason] = self.handled.get(reason, 0) + 1
             log.info("safety: %s (%s): stopping the task to recover", reason, detail or phase)
+        elif reason != self._reason:
+            log.info("safety: %s while recovering from %s", reason, self._reason)
+        if self._phase == "clear" or reason != self._reason:
+            self.handled[reason] = self.handled.get(reason, 0) + 1
+        if reason in ("bump", "cliff", "wheel-drop"):
+            self._owed = reason
         self._phase = phase
         self._reason = reason
         self._publish(reason, detail or phase)
@@ -185,10 +198,12 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
 
     def _clear(self, now: float) -> None:
         if self._phase != "clear":
-            self._publish("clear", f"recovered from {self._reason}")
-            log.info("safety: recovered from %s; the task resumes", self._reason)
+            what = self._owed or self._reason
+            self._publish("clear", f"recovered from {what}")
+            log.info("safety: recovered from %s; the task resumes", what)
         self._phase = "clear"
         self._reason = ""
+        self._owed = None
 
     def _publish(self, event: str, detail: str) -> None:
         assert self.services is not None
@@ -200,3 +215,4 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             assert self.services is not None
             self.services.robot.base.stop()
             self._phase = "clear"
+            self._owed = None

@@ -242,3 +242,83 @@ def test_a_lost_link_holds_the_robot_until_the_driver_reconnects(tmp_path):
         assert rt.robot.base.link_state == "up"
     finally:
         rt.close()
+
+
+def _bump_while_performing(rt):
+    """Run to a forward move of a performance, put the robot at the wall, and tick until the
+    guard reverses away from the bump; the robot's pose as it starts reversing."""
+    guard = _guard(rt)
+
+    def performing_forward(r):
+        left, right = r.robot.base.commanded
+        tip = r.root.tip()
+        return tip is not None and tip.name in PERFORMING and left > 0 and right > 0
+
+    assert rt.run(until=performing_forward, seconds=900) == "until"
+    _drive_into_wall(rt)
+    assert rt.run(until=lambda r: guard.phase == "reverse", max_ticks=40) == "until"
+    return guard, rt.robot.sim.roomba.pose
+
+
+@pytest.mark.parametrize(
+    ("reason", "interrupt", "resume"),
+    [
+        ("stale", lambda r: r.robot.sim.roomba.pause_stream(0.6), lambda r: None),
+        (
+            "link-down",
+            lambda r: r.robot.sim.roomba.disconnect(),
+            lambda r: r.robot.sim.roomba.reconnect(),
+        ),
+    ],
+    ids=["stale", "link-down"],
+)
+def test_a_stall_in_the_middle_of_a_bump_recovery_does_not_cancel_the_back_off(
+    tmp_path, reason, interrupt, resume
+):
+    """The robot must still back off and turn away from the wall it bumped, not be handed
+    back to the task against it because the hold that interrupted the recovery was not a
+    bump's own."""
+    rt = open_runtime(tmp_path, "train", room="6x5")
+    try:
+        guard, at_bump = _bump_while_performing(rt)
+        cfg = rt.config.tree.safety
+        rt.step()  # one tick of reversing, then the sensors go quiet
+        interrupt(rt)
+        assert rt.run(until=lambda r: guard.phase == "hold", max_ticks=20) == "until"
+        assert guard._reason == reason
+        rt.run(seconds=1.0)
+        resume(rt)
+        phases = []
+        for _ in range(200):
+            rt.step()
+            phases.append(guard.phase)
+            if guard.phase == "clear":
+                break
+        assert guard.phase == "clear"
+        assert "reverse" in phases and "turn" in phases  # the whole recovery, after the hold
+        end = rt.robot.sim.roomba.pose
+        backed_off_m = at_bump.x - end.x
+        assert backed_off_m >= 0.9 * cfg.reverse_s * cfg.reverse_mm_s / 1000
+        turned = abs(math.degrees(math.remainder(end.theta - at_bump.theta, math.tau)))
+        assert turned >= 80  # turned away by 90..180 degrees (less the odometry's slip)
+        assert guard.handled == {"bump": 1, reason: 1}
+        bumps = len(_bump_stops(rt))
+        rt.run(seconds=5)
+        assert len(_bump_stops(rt)) == bumps  # the task did not drive back into the wall
+    finally:
+        rt.close()
+
+
+def test_a_cliff_during_a_bump_recovery_is_counted_and_recovered_from(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5")
+    try:
+        guard, _ = _bump_while_performing(rt)
+        rt.robot.sim.roomba.set_cliff("left")
+        assert rt.run(until=lambda r: guard.phase == "hold", max_ticks=20) == "until"
+        assert guard._reason == "cliff"
+        assert rt.robot.sim.roomba.wheel_velocities == (0, 0)
+        rt.robot.sim.roomba.set_cliff("left", False)
+        assert rt.run(until=lambda r: guard.phase == "clear", seconds=30) == "until"
+        assert guard.handled == {"bump": 1, "cliff": 1}
+    finally:
+        rt.close()
