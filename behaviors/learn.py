@@ -5,6 +5,10 @@ committed before the map's wins and votes change, so a vote counts only once it 
 a restart resumes with it. An interaction without an answer is recorded with no winner and
 leaves the map alone. The ``vote`` and ``map_changed`` events are published after the commit,
 so a page that refetches on them sees the vote.
+
+When the app stops between the vote and this step (SIGTERM, Ctrl-C, ``systemctl stop``),
+:meth:`Learn.shutdown` records the round's accepted vote before the store closes: a person who
+answered just before the stop is not lost.
 """
 
 from __future__ import annotations
@@ -13,8 +17,9 @@ import logging
 
 from py_trees.common import Status
 
+from app.votes import Answer
 from app.web.schema import publish_map_changed, publish_vote
-from behaviors.common import ANSWER, NODE, PAIR, Step
+from behaviors.common import ANSWER, NODE, PAIR, Step, done_steps
 
 log = logging.getLogger(__name__)
 
@@ -55,3 +60,18 @@ class Learn(Step):
             )
             publish_map_changed(s.hub, now, reason="vote")
         return Status.SUCCESS
+
+    def shutdown(self) -> None:
+        """The tree is going away: record a vote this round took but has not learned yet.
+
+        py_trees calls ``shutdown()`` when the runtime closes, after the tree was stopped
+        (which is when :class:`~behaviors.vote.AskForVote` keeps an answer it had not taken)
+        and before the store closes.
+        """
+        if self.services is None or self.name in done_steps():
+            return
+        if not isinstance(self.bb.get(ANSWER), Answer):
+            return
+        log.info("learn: the app stops with a vote not yet learned; recording it")
+        if self.on_tick() == Status.SUCCESS:
+            done_steps().add(self.name)

@@ -4,8 +4,12 @@ Every vote source (the simulated person, a terminal prompt, the Roomba's buttons
 page) answers through :class:`app.votes.VoteBox`, the one path for votes; this step only opens
 the question, polls :meth:`~app.votes.VoteBox.answer_for` each tick and closes it. No answer
 before the deadline is *no vote*: ``ANSWER`` is None and Learn records the interaction without
-a winner. Nothing is ever guessed. The whole "ask for a vote" of the paper (intro, perform the
-first, perform the second, this question) is assembled in :mod:`trees`.
+a winner. Nothing is ever guessed, and nothing accepted is dropped: an answer the box took
+(the web page told the person "accepted") counts even when it came in the same moment as
+the deadline, a hazard that pre-empts the step, or the app stopping. :meth:`AskForVote.on_stop`
+keeps it for Learn, and :meth:`behaviors.learn.Learn.shutdown` records it on a stop. The whole
+"ask for a vote" of the paper (intro, perform the first, perform the second, this question) is
+assembled in :mod:`trees`.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from py_trees.common import Status
 
 from app.votes import Question
 from app.web.schema import publish_speech
-from behaviors.common import ANSWER, NODE, PAIR, Step
+from behaviors.common import ANSWER, NODE, PAIR, Step, done_steps
 
 log = logging.getLogger(__name__)
 
@@ -62,21 +66,30 @@ class AskForVote(Step):
             return Status.FAILURE
         s = self.s
         answer = s.votebox.answer_for(q.id)
+        if answer is None and s.clock.now() > q.deadline:
+            # closing is what ends the time to answer: one accepted until then still counts
+            answer = s.votebox.close(q.id)
+            if answer is None:
+                log.info("vote: no answer within %.0f s: no vote", self.timeout_s)
+                self.bb.set(ANSWER, None, overwrite=True)
+                return Status.SUCCESS
         if answer is not None:
             log.info("vote: %s (%s) via %s", answer.choice, answer.winner, answer.source)
             self.bb.set(ANSWER, answer, overwrite=True)
-            return Status.SUCCESS
-        if s.clock.now() > q.deadline:
-            log.info("vote: no answer within %.0f s: no vote", self.timeout_s)
-            self.bb.set(ANSWER, None, overwrite=True)
             return Status.SUCCESS
         return Status.RUNNING
 
     def on_stop(self, new_status: Status) -> None:
         s = self.s
         if self._question is not None:
-            s.votebox.close(self._question.id)  # idempotent; later answers are refused
+            answer = s.votebox.close(self._question.id)  # idempotent; later answers refused
             self._question = None
+            if answer is not None and new_status == Status.INVALID:
+                # answered, but pre-empted (a hazard, the app stopping) before this step
+                # took it: the person's vote stands, and the resumed round goes on to Learn
+                log.info("vote: %s (%s) via %s, kept", answer.choice, answer.winner, answer.source)
+                self.bb.set(ANSWER, answer, overwrite=True)
+                done_steps().add(self.name)
         s.robot.voice.cancel()
         s.robot.face.show("neutral", 0)
         publish_speech(s.hub, s.clock.now(), text=self.question, speaking=False)

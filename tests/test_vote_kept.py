@@ -1,0 +1,114 @@
+"""An answer the vote box accepted is never dropped: not when a hazard pre-empts the question
+before the tree picks the answer up, not when the app stops in that moment, and not when it
+comes at the very end of the time to answer. (The web page has already told the person
+"accepted".)"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+from tree_fixtures import open_runtime
+
+from app.store import Store, store_path
+
+
+def _tip(rt):
+    tip = rt.root.tip()
+    return tip.name if tip is not None else None
+
+
+def _asking(rt):
+    """Run until the robot asks; the open question (the simulated people never answer)."""
+    assert rt.run(until=lambda r: _tip(r) == "Ask which fitted", seconds=900) == "until"
+    question = rt.votebox.current
+    assert question is not None
+    return question
+
+
+def _interactions(state):
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        return store.interactions(), store.totals().votes
+
+
+def test_a_vote_that_arrives_with_a_hazard_is_learned_after_the_recovery(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        question = _asking(rt)
+        rt.robot.sim.roomba.set_cliff("front_left")
+        rt.step()  # the poll after this tick sees the cliff
+        answer = rt.votebox.submit(question.id, "first", source="web", now=rt.now)
+        rt.step()  # the guard pre-empts the question before it reads the answer
+        guard = next(n for n in rt.root.iterate() if n.name == "Safety guard")
+        assert guard.phase == "hold"
+        rt.robot.sim.roomba.set_cliff("front_left", False)
+        assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=300) == "until"
+        asked_again = rt.votebox.current is not None and rt.votebox.current.id != question.id
+    finally:
+        rt.close()
+    (interaction,), votes = _interactions(tmp_path)
+    assert (interaction.winner, interaction.source) == (answer.winner, "web")
+    assert votes == 1
+    assert not asked_again  # the person was not asked again for the vote they gave
+
+
+def test_a_vote_accepted_just_before_the_app_stops_is_in_the_store(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    accepted = []
+    try:
+        question = _asking(rt)
+
+        def vote_then_sigterm(r):
+            if not accepted:
+                accepted.append(r.votebox.submit(question.id, "second", source="web", now=r.now))
+                os.kill(os.getpid(), signal.SIGTERM)  # systemctl stop, between two ticks
+            return False
+
+        assert rt.run(until=vote_then_sigterm, seconds=60) == "stopped"
+    finally:
+        rt.close()
+    (interaction,), votes = _interactions(tmp_path)
+    assert (interaction.winner, interaction.source) == (accepted[0].winner, "web")
+    assert votes == 1
+    restarted = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        assert restarted.counts.votes == 1  # and the restarted robot has learned it
+    finally:
+        restarted.close()
+
+
+def test_a_stop_without_an_answer_records_no_interaction(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        _asking(rt)
+    finally:
+        rt.close()
+    interactions, votes = _interactions(tmp_path)
+    assert interactions == [] and votes == 0  # nothing is made up for a half-done round
+
+
+def test_a_vote_accepted_at_the_deadline_counts(tmp_path):
+    """The web thread's vote lands between the step's look at the box and its look at the
+    clock (forced here; on the robot a microsecond's window): it was on time, so it counts."""
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        question = _asking(rt)
+        box, clock = rt.votebox, rt.clock
+        look = box.answer_for
+        accepted = []
+
+        def answer_for(question_id):
+            found = look(question_id)
+            if found is None and not accepted and clock.now() + rt.tick_s > question.deadline:
+                accepted.append(box.submit(question_id, "second", source="web", now=clock.now()))
+                clock.advance(question.deadline - clock.now() + 1e-6)
+            return found
+
+        box.answer_for = answer_for  # type: ignore[method-assign]
+        assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=120) == "until"
+    finally:
+        rt.close()
+    assert accepted
+    (interaction,), votes = _interactions(tmp_path)
+    assert (interaction.winner, interaction.source) == (accepted[0].winner, "web")
+    assert votes == 1
