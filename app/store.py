@@ -12,7 +12,16 @@ when it returns), foreign keys on, explicit ``BEGIN IMMEDIATE`` transactions
 (:meth:`Store.transaction`). A file is checked before it is used, through a read-only
 connection so that a file we refuse is never modified, renamed or reset: it must be SQLite,
 pass ``PRAGMA quick_check``, carry our application id, have a schema version this code knows
-and all of its tables. Every problem is a :class:`StoreError` naming the file.
+and all of its tables. An empty or missing file beside a journal (``-wal``) that holds data is
+a store whose main file was lost, not a new store. Every problem is a :class:`StoreError`
+naming the file.
+
+One writer at a time: a store opened for writing holds an exclusive ``flock`` on its file
+until it is closed, so a second ``affecta run`` or ``simulate`` on the same state directory is
+refused at once instead of interleaving its map events with the first one's. Readers take no
+lock and may come and go while the writer runs. A reader who may not write the directory (a
+service's ``/var/lib/affecta`` read by a researcher in its group) can still read a store that
+was closed cleanly: with no journal beside it, it is opened immutable.
 
 This module is the only one that speaks SQL; :mod:`app.memory` pairs it with the live map.
 """
@@ -25,6 +34,7 @@ import logging
 import math
 import os
 import sqlite3
+import sys
 import tempfile
 import threading
 import time
@@ -333,10 +343,18 @@ class Store:
     The connection is shared between threads behind a lock.
     """
 
-    def __init__(self, path: Path, conn: sqlite3.Connection, *, readonly: bool) -> None:
+    def __init__(
+        self,
+        path: Path,
+        conn: sqlite3.Connection,
+        *,
+        readonly: bool,
+        writer_lock: int | None = None,
+    ) -> None:
         self._path = path
         self._conn = conn
         self._readonly = readonly
+        self._writer_lock = writer_lock  # a descriptor holding the file's flock, if writing
         self._lock = threading.RLock()
         self._closed = False
 
@@ -350,24 +368,35 @@ class Store:
 
         An existing file is checked read-only first; if it is refused it is left exactly as
         it was. ``readonly`` opens for queries only (for ``affecta map show`` and the like).
+        A store already open for writing in another process (or through another
+        :class:`Store` of this one) is refused for writing.
         """
         path = Path(path)
         if path.is_dir():
             raise StoreError(f"{path}: is a directory, not a store file")
-        # An empty file (0 bytes, or SQLite with nothing in it) is a store yet to be made.
-        empty = not path.exists() or path.stat().st_size == 0 or _check_existing(path)
-        if empty and (not create or readonly):
-            raise StoreError(f"{path}: no store here")
+        _refuse_orphaned_journal(path)
+        writer_lock = None
+        if not readonly and (create or path.exists()):
+            writer_lock = _lock_for_writing(path)
         try:
-            conn = _connect(path, readonly=readonly)
-        except sqlite3.Error as exc:
-            raise _store_error(path, "cannot open", exc) from None
-        store = cls(path, conn, readonly=readonly)
+            # An empty file (0 bytes, or SQLite with nothing in it) is a store yet to be made.
+            empty = not path.exists() or path.stat().st_size == 0 or _check_existing(path)
+            if empty and (not create or readonly):
+                raise StoreError(f"{path}: no store here")
+            try:
+                conn = _connect(path, readonly=readonly)
+            except sqlite3.Error as exc:
+                raise _store_error(path, "cannot open", exc) from None
+        except BaseException:
+            if writer_lock is not None:
+                os.close(writer_lock)
+            raise
+        store = cls(path, conn, readonly=readonly, writer_lock=writer_lock)
         try:
             if not readonly:
                 store._prepare(new=empty)
         except BaseException:
-            conn.close()
+            store._release()
             raise
         log.debug("opened store %s (readonly=%s)", path, readonly)
         return store
@@ -414,6 +443,19 @@ class Store:
                 self._conn.close()
             except sqlite3.Error as exc:
                 raise _store_error(self._path, "cannot close", exc) from None
+            finally:
+                self._drop_writer_lock()
+
+    def _release(self) -> None:
+        """Close without raising (an open that failed half-way)."""
+        with suppress(sqlite3.Error):
+            self._conn.close()
+        self._drop_writer_lock()
+
+    def _drop_writer_lock(self) -> None:
+        fd, self._writer_lock = self._writer_lock, None
+        if fd is not None:
+            os.close(fd)  # (closing the descriptor releases its flock)
 
     def __enter__(self) -> Store:
         return self
@@ -846,7 +888,86 @@ def _filters(
 def _connect(path: Path, *, readonly: bool) -> sqlite3.Connection:
     mode = "ro" if readonly else "rwc"
     uri = f"{path.resolve().as_uri()}?mode={mode}"
-    return sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
+    conn = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
+    if not readonly:
+        return conn
+    try:
+        conn.execute("PRAGMA schema_version").fetchone()  # (reads the header, opens -shm)
+        return conn
+    except sqlite3.DatabaseError as exc:
+        # A WAL store is read through its -shm side file, which a reader who may not write
+        # the directory cannot make. With no -wal beside it the store was closed cleanly and
+        # nobody writes it now, so it can be read as the immutable file it then is. (Any
+        # other error, a damaged file say, is the checks' to report.)
+        name = getattr(exc, "sqlite_errorname", "")
+        if not name.startswith(("SQLITE_READONLY", "SQLITE_CANTOPEN")):
+            return conn
+        conn.close()
+        if _side_file(path, "-wal").exists():
+            raise sqlite3.OperationalError(
+                f"{exc}; its journal {path.name}-wal is there but this user cannot open it "
+                "read-only beside it (the directory is not writable): read it as the user "
+                "that runs the robot, or copy the directory"
+            ) from None
+    return sqlite3.connect(
+        uri + "&immutable=1", uri=True, isolation_level=None, check_same_thread=False
+    )
+
+
+def _side_file(path: Path, suffix: str) -> Path:
+    return path.with_name(path.name + suffix)
+
+
+def _refuse_orphaned_journal(path: Path) -> None:
+    """Refuse a missing or empty store file whose ``-wal`` journal holds data.
+
+    SQLite would take such a file for a new, empty database and delete the journal, with
+    every commit the main file had not taken in yet: a store whose file was truncated,
+    replaced or deleted must be restored, not started afresh.
+    """
+    wal = _side_file(path, "-wal")
+    try:
+        journal = wal.stat().st_size
+        size = path.stat().st_size if path.exists() else None
+    except OSError:
+        return
+    if journal > 0 and not size:
+        state = "missing" if size is None else "empty"
+        raise StoreError(
+            f"{path}: the store file is {state}, but its journal {wal.name} holds {journal} "
+            "bytes of it: the main file was lost or truncated, so this is not a new store. "
+            f"Nothing was changed; keep both files and restore {path.name} from a backup"
+        )
+
+
+def _lock_for_writing(path: Path) -> int:
+    """A descriptor holding an exclusive ``flock`` on ``path`` (made empty if missing).
+
+    flock locks belong to the open file, not to the process, and do not meet SQLite's own
+    (POSIX) locks, so holding one beside SQLite's connection is safe; closing the
+    descriptor, or the process ending however it ends, releases it.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot open it ({exc.strerror or exc})") from None
+    if sys.platform == "win32":  # (no flock: the robot runs Linux)
+        return fd
+    import fcntl
+
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise StoreError(
+            f"{path}: another process is writing this store (an 'affecta run' or "
+            "'affecta simulate' on the same state directory?); stop it first, or use "
+            "another --state"
+        ) from None
+    except OSError as exc:  # a file system without locks: say so rather than risk it
+        os.close(fd)
+        raise StoreError(f"{path}: cannot lock it for writing ({exc.strerror or exc})") from None
+    return fd
 
 
 def _store_error(path: Path, doing: str, exc: sqlite3.Error) -> StoreError:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import re
 import sqlite3
 from collections.abc import Iterator
@@ -448,3 +449,147 @@ def test_no_map_yet_is_a_clear_error(store):
     assert not store.has_map()
     with pytest.raises(StoreError, match="holds no map yet"):
         store.latest_map()
+
+
+# ---- one writer; a lost main file; readers without write access ------------------------------
+
+
+def _journal_copy(tmp_path: Path) -> Path:
+    """A state directory copied while its writer had commits still only in the ``-wal``
+    journal (as after a kill, before any checkpoint); the copy's store path."""
+    live = tmp_path / "live"
+    live.mkdir()
+    writer = Store.open(live / DB_NAME)
+    try:
+        run = writer.start_run(mode="sim", config={})
+        writer.add_snapshot(ContextMap(n_attributes=2, seed=1))
+        for i in range(20):
+            with writer.transaction():
+                writer.add_interaction(
+                    run_id=run, wall=1.0, mono=float(i), node=(0, 0), shown=(0, 1),
+                    winner=None, source="none", strategy="paper", person=None, room=None,
+                    event_seq=None,
+                )  # fmt: skip
+        copy = tmp_path / "copy"
+        copy.mkdir()
+        for name in (DB_NAME, DB_NAME + "-wal"):
+            (copy / name).write_bytes((live / name).read_bytes())
+    finally:
+        writer.close()
+    assert (copy / (DB_NAME + "-wal")).stat().st_size > 0
+    return copy / DB_NAME
+
+
+@pytest.mark.parametrize("lost", ["emptied", "deleted"])
+def test_a_lost_main_file_beside_a_full_journal_is_refused_not_started_afresh(tmp_path, lost):
+    path = _journal_copy(tmp_path)
+    wal = path.with_name(DB_NAME + "-wal")
+    if lost == "emptied":
+        path.write_bytes(b"")
+    else:
+        path.unlink()
+    journal = sha(wal)
+    for readonly in (False, True):
+        with pytest.raises(StoreError, match=r"journal .*-wal holds .* not a new store"):
+            Store.open(path, readonly=readonly)
+    assert sha(wal) == journal  # the commits in it are still there to be restored
+    assert (path.exists() and path.stat().st_size == 0) == (lost == "emptied")
+
+
+def test_the_journal_copy_itself_is_a_sound_store(tmp_path):
+    """(The control: the copy the test above damages holds the 20 interactions.)"""
+    path = _journal_copy(tmp_path)
+    with Store.open(path, create=False, readonly=True) as s:
+        assert len(s.interactions()) == 20
+
+
+def test_a_second_writer_is_refused_until_the_first_closes(tmp_path):
+    path = tmp_path / DB_NAME
+    first = Store.open(path)
+    try:
+        with pytest.raises(StoreError, match="another process is writing this store"):
+            Store.open(path)
+        with Store.open(path, create=False, readonly=True) as reader:  # readers are welcome
+            assert reader.totals().measurements == 0
+    finally:
+        first.close()
+    Store.open(path).close()  # closed: the next writer may open it
+
+
+def test_a_writer_in_another_process_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / DB_NAME
+    script = (
+        "import sys\n"
+        "from app.store import Store, StoreError\n"
+        "try:\n"
+        "    Store.open(sys.argv[1]).close()\n"
+        "except StoreError as exc:\n"
+        "    print(exc); sys.exit(3)\n"
+    )
+    with Store.open(path):
+        held = subprocess.run(
+            [sys.executable, "-c", script, str(path)], capture_output=True, text=True
+        )
+    assert held.returncode == 3, held.stderr
+    assert "another process is writing this store" in held.stdout
+    free = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True)
+    assert free.returncode == 0, free.stderr
+
+
+def test_a_killed_writer_leaves_no_lock_behind(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / DB_NAME
+    writer = subprocess.Popen(
+        [sys.executable, "-c",
+         "import sys, time\nfrom app.store import Store\n"
+         "s = Store.open(sys.argv[1]); print('open', flush=True); time.sleep(60)", str(path)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert writer.stdout is not None and writer.stdout.readline().strip() == "open"
+        with pytest.raises(StoreError, match="another process"):
+            Store.open(path)
+    finally:
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+    Store.open(path).close()
+
+
+def test_a_reader_who_may_not_write_the_directory_reads_a_cleanly_closed_store(tmp_path):
+    """The service's state directory read by someone else (docs/install-pi.md): SQLite cannot
+    make the ``-shm`` file there, and the store must still read, not be called damaged."""
+    import shutil
+    import subprocess
+    import sys
+
+    source = filled_store_file(tmp_path / DB_NAME, rows=30)
+    shut = tmp_path / "shut"
+    shut.mkdir()
+    shutil.copy(source, shut / DB_NAME)
+    script = (
+        "import sys\n"
+        "from app.store import Store\n"
+        "with Store.open(sys.argv[1], create=False, readonly=True) as s:\n"
+        "    print(s.totals().measurements, len(s.interactions()))\n"
+    )
+    (shut / DB_NAME).chmod(0o444)
+    shut.chmod(0o555)
+    try:
+        command = [sys.executable, "-c", script, str(shut / DB_NAME)]
+        if hasattr(os, "geteuid") and os.geteuid() == 0:
+            # root writes anywhere: run the reader without root's capabilities
+            command = ["setpriv", "--bounding-set=-all", "--inh-caps=-all", *command]
+            if shutil.which("setpriv") is None:
+                pytest.skip("running as root without setpriv: cannot drop the right to write")
+        read = subprocess.run(command, capture_output=True, text=True)
+    finally:
+        shut.chmod(0o755)
+    assert read.returncode == 0, read.stderr
+    assert read.stdout.split() == ["30", "30"]
+    assert sorted(p.name for p in shut.iterdir()) == [DB_NAME]  # nothing made beside it
