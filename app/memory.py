@@ -76,7 +76,7 @@ class Memory:
         store: Store,
         *,
         new_map_factory: Callable[[], ContextMap],
-        run_id: int,
+        run_id: int | Callable[[], int],
         clock: Clock,
         snapshot_every: int = 50,
         wall: Callable[[], float] = time.time,
@@ -86,8 +86,11 @@ class Memory:
         The factory also says what map the caller expects: when resuming, a stored map with
         other attribute names, grid shape, behaviour count, weights, learning rate or radius
         raises :class:`MapMismatchError` naming each difference. ``run_id`` is from
-        :meth:`Store.start_run`; ``clock`` gives the monotonic (or virtual) time recorded with
-        each row; ``snapshot_every`` is ``StoreConfig.snapshot_every``.
+        :meth:`Store.start_run`, or a function that starts the run and returns its id,
+        called only once the stored map has been accepted (so a store refused here gets no
+        run recorded for an attempt that never ran); ``clock`` gives the monotonic (or
+        virtual) time recorded with each row; ``snapshot_every`` is
+        ``StoreConfig.snapshot_every``.
         """
         expected = new_map_factory()
         if store.has_map():
@@ -111,7 +114,7 @@ class Memory:
         return cls(
             store,
             cm,
-            run_id=run_id,
+            run_id=run_id if isinstance(run_id, int) else run_id(),
             clock=clock,
             snapshot_every=snapshot_every,
             wall=wall,

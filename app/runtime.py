@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -138,27 +139,52 @@ class Transition:
 def read_transitions(path: str | Path) -> Iterator[Transition]:
     """Replay a transition log (a state directory or the file itself), oldest first.
 
-    A torn last line (the process was killed mid-write) is skipped; any other bad line is a
-    ValueError naming the line number.
+    A torn last line (the process was killed mid-write) is skipped; any other bad line
+    (bad JSON, not UTF-8) is a ValueError naming the line number.
     """
     p = Path(path)
     if p.is_dir():
         p = p / TRANSITIONS_FILE
-    with p.open(encoding="utf-8") as f:
+    with p.open("rb") as f:
         lines = f.readlines()
     for i, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
-            d = json.loads(line)
+            d = json.loads(line.decode("utf-8"))
             yield Transition(
                 int(d["tick"]), float(d["t"]), str(d["node"]), str(d["from"]), str(d["to"])
             )
-        except (ValueError, KeyError, TypeError) as exc:
-            if i == len(lines) and not line.endswith("\n"):
+        except (ValueError, KeyError, TypeError) as exc:  # (UnicodeDecodeError is a ValueError)
+            if i == len(lines) and not line.endswith(b"\n"):
                 log.warning("%s: line %d is incomplete (torn write); skipped", p, i)
                 return
             raise ValueError(f"{p}: line {i} is not a transition: {exc}") from None
+
+
+def open_log_for_append(path: Path) -> IO[str]:
+    """``path`` opened to append lines, a torn last line (a kill mid-write) cut off first.
+
+    Appending after a torn line would glue the next run's first record onto it, losing that
+    record and leaving a bad line in the middle of the log, which no reader skips.
+    """
+    try:
+        with path.open("r+b") as f:
+            size = f.seek(0, os.SEEK_END)
+            block = min(size, 1 << 16)
+            f.seek(size - block)
+            tail = f.read(block)
+            if tail and not tail.endswith(b"\n"):
+                cut = tail.rfind(b"\n")
+                if cut >= 0 or block == size:
+                    keep = size - block + cut + 1
+                    log.warning("%s: cutting off a torn last line (%d bytes)", path, size - keep)
+                    f.truncate(keep)
+                else:  # a "line" of more than 64 KB is not ours: keep it, start a new one
+                    f.write(b"\n")
+    except FileNotFoundError:
+        pass
+    return path.open("a", encoding="utf-8")
 
 
 class _TransitionRecorder:
@@ -236,7 +262,7 @@ class Runtime:
         self.tree.setup(services=services)
         out = None
         if state_dir is not None and config.runtime.transitions:
-            out = (Path(state_dir) / TRANSITIONS_FILE).open("a", encoding="utf-8")
+            out = open_log_for_append(Path(state_dir) / TRANSITIONS_FILE)
         self._recorder = _TransitionRecorder(root, out)
         from behaviors.identify import IdentifyContext
         from behaviors.learn import Learn
@@ -314,11 +340,11 @@ class Runtime:
             closers.append(store.close)
             totals = store.totals()
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
-            run_id = store.start_run(mode=mode, config=config_to_dict(config))
             memory = Memory.open(
                 store,
                 new_map_factory=factory,
-                run_id=run_id,
+                # (recorded once the stored map is accepted: a refused store stays as it was)
+                run_id=lambda: store.start_run(mode=mode, config=config_to_dict(config)),
                 clock=clock,
                 snapshot_every=config.store.snapshot_every,
             )

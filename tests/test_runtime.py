@@ -187,3 +187,55 @@ def test_open_refuses_bad_combinations(tmp_path):
         Runtime.open(quick_config(), "train", state_dir=tmp_path)
     with pytest.raises(ValueError, match="unknown mode"):
         open_runtime(tmp_path, "dance")
+
+
+def test_a_torn_last_transition_is_cut_off_before_the_next_run_appends(tmp_path):
+    rt = open_runtime(tmp_path, "explore", people=0)
+    try:
+        rt.run(seconds=5)
+    finally:
+        rt.close()
+    first_run = list(read_transitions(tmp_path))
+    with (tmp_path / "transitions.jsonl").open("a", encoding="utf-8") as f:
+        f.write('{"tick": 5, "t": 1')  # a kill in the middle of a write
+    rt = open_runtime(tmp_path, "explore", people=0)
+    try:
+        rt.run(seconds=5)
+    finally:
+        rt.close()
+    log = list(read_transitions(tmp_path))  # no bad line in the middle
+    second_run = log[len(first_run) :]
+    assert log[: len(first_run)] == first_run
+    assert second_run and second_run[0].tick == 1  # the new run's first record is whole
+    assert {t.node for t in second_run if t.tick == 1} >= {"Safety guard", "Measure context"}
+
+
+def test_a_transition_line_that_is_not_text_is_named(tmp_path):
+    (tmp_path / "transitions.jsonl").write_bytes(
+        b'{"tick": 1, "t": 0.0, "node": "a", "from": "INVALID", "to": "RUNNING"}\n'
+        b"\xff\xfe junk\n"
+        b'{"tick": 2, "t": 0.1, "node": "a", "from": "RUNNING", "to": "SUCCESS"}\n'
+    )
+    with pytest.raises(ValueError, match="line 2 is not a transition"):
+        list(read_transitions(tmp_path))
+
+
+def test_a_refused_start_records_no_run(tmp_path):
+    import dataclasses
+
+    from app.memory import MapMismatchError
+
+    open_runtime(tmp_path, "explore", people=0).close()
+    with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
+        runs = store.run_count()
+    config = quick_config()
+    other = dataclasses.replace(config, map=dataclasses.replace(config.map, rows=5))
+    for _ in range(3):
+        with pytest.raises(MapMismatchError):
+            open_runtime(tmp_path, "explore", people=0, config=other)
+    with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
+        assert store.run_count() == runs  # the refused file is left as it was
+    rt = open_runtime(tmp_path, "explore", people=0)  # and the right config still opens it
+    rt.close()
+    with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
+        assert store.run_count() == runs + 1
