@@ -30,6 +30,9 @@ def test_one_run_writes_the_summary_figures_report_and_store(quick_out, capsys):
     assert s["seed"] == 3 and s["strategy"] == "paper"
     assert s["interactions"] == 6 and s["measurements"] == 10
     assert s["validation"]["observers"] == 90
+    text = (quick_out / "report.md").read_text()
+    assert "the trained 10x10 context map" in text  # the experiment's map, as the paper's
+    assert "diamonds are the paper's values" in text  # and Figure 3 draws them
 
 
 def test_status_reads_the_experiments_store(quick_out, capsys):
@@ -81,3 +84,12 @@ def test_repeats_from_the_command_line(tmp_path, capsys):
     assert s["strategies"] == ["paper"] and s["seeds"] == [1]
     assert s["aggregate"]["paper"]["runs"] == 1
     assert "How often the paper's findings hold" in (out / "report.md").read_text()
+
+
+def test_an_out_that_is_a_file_is_refused_before_the_run(tmp_path, capsys):
+    taken = tmp_path / "taken"
+    taken.write_text("a user's file")
+    assert main(["experiment", "--quick", "--out", str(taken)]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "exists and is not a directory" in err and "Traceback" not in err
+    assert taken.read_text() == "a user's file"

@@ -113,3 +113,50 @@ def test_bad_arguments_are_refused(tmp_path):
         run_repeats([], [1], tmp_path)
     with pytest.raises(ValueError, match="jobs must be >= 1"):
         run_repeats(["paper"], [1], tmp_path, jobs=0)
+
+
+def _no_runs(monkeypatch):
+    import app.experiment.repeats as repeats
+
+    def refuse(job):
+        pytest.fail(f"{job[:2]} ran, but the repeat should have stopped first")
+
+    monkeypatch.setattr(repeats, "one_run", refuse)
+
+
+def test_an_unusable_out_is_refused_before_any_run(tmp_path, monkeypatch):
+    _no_runs(monkeypatch)
+    (tmp_path / "runs").write_text("not a directory")
+    with pytest.raises(ValueError, match="runs: exists and is not a directory"):
+        run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)
+
+
+def test_a_run_file_that_is_a_directory_is_refused_before_any_run(tmp_path, monkeypatch):
+    _no_runs(monkeypatch)
+    run_file(tmp_path, "paper", 2).mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"paper-2\.json: is not a file"):
+        run_repeats(["paper"], [1, 2], tmp_path, protocol=TINY, jobs=1)
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        pytest.param(lambda s: s.update(seed=s["seed"] + 1), id="another seed's run"),
+        pytest.param(lambda s: s.update(strategy="uniform"), id="another strategy's run"),
+        pytest.param(lambda s: s.pop("findings"), id="no findings"),
+        pytest.param(lambda s: s["validation"].update(observers=0), id="no observers"),
+        pytest.param(lambda s: s["regret"].update(weak_mean="x"), id="regret not a number"),
+    ],
+)
+def test_a_cached_run_file_that_cannot_be_counted_is_run_again(tmp_path, damage):
+    first = run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)["paper"][0]
+    path = run_file(tmp_path, "paper", 1)
+    data = json.loads(path.read_text())
+    damage(data)
+    path.write_text(json.dumps(data))
+    again = run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)["paper"][0]
+    assert again["seed"] == 1 and again["strategy"] == "paper"
+    for key in ("findings", "regret", "validation"):  # run again: the seeded run's own result
+        assert again[key] == first[key]
+    assert json.loads(path.read_text())["seed"] == 1
+    aggregate({"paper": [again]})  # and it can be counted

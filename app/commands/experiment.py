@@ -107,12 +107,15 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 
 def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str) -> int:
-    from pathlib import Path
 
+    from app.experiment.outdir import output_dir
     from app.experiment.protocol import ProtocolError, run_protocol
     from app.experiment.report import REPORT_FILE, write_run
 
-    out = Path(args.out)
+    try:
+        out = output_dir(args.out)
+    except ValueError as exc:
+        raise UserError(f"--out: {exc}") from None
     state = out / "state"
     if state.exists() and any(state.iterdir()):
         raise UserError(f"{state} already holds a run; choose another --out or remove it")
@@ -128,7 +131,10 @@ def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str)
         )
     except ProtocolError as exc:
         raise UserError(str(exc)) from None
-    summary = write_run(run, out)
+    try:
+        summary = write_run(run, out)
+    except (ValueError, OSError) as exc:
+        raise UserError(f"{out}: cannot write the report: {exc}") from None
     wall = time.perf_counter() - t0
     t, v = summary["training"], summary["validation"]
     print(
@@ -182,8 +188,13 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
         )
     except ProtocolError as exc:
         raise UserError(str(exc)) from None
+    except ValueError as exc:  # (a bad --out, a run file that is a directory)
+        raise UserError(str(exc)) from None
     aggregated = aggregate(runs)
-    write_repeats(runs, aggregated, out, wall_s=time.perf_counter() - t0, jobs=jobs)
+    try:
+        write_repeats(runs, aggregated, out, wall_s=time.perf_counter() - t0, jobs=jobs)
+    except (ValueError, OSError) as exc:
+        raise UserError(f"{out}: cannot write the report: {exc}") from None
     for strategy in strategies:
         f = aggregated[strategy]["findings"]
         m = aggregated[strategy]["means"]

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from app.config import Config, config_to_dict
+from app.experiment.outdir import output_dir
 from app.experiment.protocol import Protocol
 from app.stats import mean_ci, wilson_interval
 
@@ -102,6 +103,7 @@ def run_repeats(
     if jobs is not None and jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     out = Path(out)
+    output_dir(out / "runs")  # (a bad --out fails now, not after every worker's run)
     protocol = protocol if protocol is not None else Protocol()
     fields = asdict(protocol)
     results: dict[tuple[str, int], dict[str, Any]] = {}
@@ -110,7 +112,9 @@ def run_repeats(
     for seed in seeds:  # seed by seed, so an interrupted repeat compares like with like
         for strategy in strategies:
             path = run_file(out, strategy, seed)
-            cached = _read_cached(path, fields, fingerprint)
+            if path.exists() and not path.is_file():
+                raise ValueError(f"{path}: is not a file (a run's summary goes there); remove it")
+            cached = _read_cached(path, fields, fingerprint, strategy, seed)
             if cached is not None:
                 results[(strategy, seed)] = cached
             else:
@@ -177,9 +181,10 @@ def _config_fingerprint(base: Config | None) -> Any:
 
 
 def _read_cached(
-    path: Path, protocol_fields: dict[str, Any], fingerprint: Any
+    path: Path, protocol_fields: dict[str, Any], fingerprint: Any, strategy: str, seed: int
 ) -> dict[str, Any] | None:
-    """A finished run's summary, if it is there and was run with the same protocol/config."""
+    """A finished run's summary, if it is there, was run with the same protocol and config,
+    is the run its name says, and holds what :func:`aggregate` reads (else it is run again)."""
     if not path.is_file():
         return None
     try:
@@ -193,7 +198,43 @@ def _read_cached(
     if data.get("base_config") != fingerprint:
         log.info("%s was run with another config; running it again", path)
         return None
+    problem = _unusable(data, strategy, seed)
+    if problem is not None:
+        log.warning("%s %s; running it again", path, problem)
+        return None
     return data
+
+
+def _unusable(data: dict[str, Any], strategy: str, seed: int) -> str | None:
+    """Why a run file cannot be counted as run (strategy, seed), or None if it can."""
+    if data.get("strategy") != strategy or data.get("seed") != seed:
+        return (
+            f"holds the run of {data.get('strategy')!r} seed {data.get('seed')!r}, "
+            f"not {strategy!r} seed {seed}"
+        )
+    findings = data.get("findings")
+    if not isinstance(findings, dict) or any(
+        not isinstance(findings.get(key), bool) for key, _ in FINDINGS
+    ):
+        return "lacks the findings"
+    validation = data.get("validation")
+    if (
+        not isinstance(validation, dict)
+        or not isinstance(validation.get("observers"), int)
+        or validation["observers"] < 1
+        or not isinstance(validation.get("preferred"), int)
+        or "picked_behavior" not in validation
+    ):
+        return "lacks a usable validation"
+    if not isinstance(data.get("wall_s"), (int, float)):
+        return "lacks its wall time"
+    try:
+        values = [get(data) for _, _, get in MEANS]
+    except (KeyError, TypeError, ZeroDivisionError):
+        return "lacks the regret figures"
+    if any(v is not None and not isinstance(v, (int, float)) for v in values):
+        return "holds regret figures that are not numbers"
+    return None
 
 
 def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
