@@ -305,8 +305,12 @@ def encode_map(cm: ContextMap) -> bytes:
 
 
 def decode_map(blob: bytes) -> ContextMap:
-    with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in npz.files}
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        # (numpy's own message for junk suggests loading it with pickles allowed: never)
+        raise ValueError(f"not a map snapshot (bad .npz data: {type(exc).__name__})") from None
     return ContextMap.from_arrays(arrays)
 
 
@@ -804,23 +808,24 @@ class Store:
             "ORDER BY id",
             params,
         )
-        return [
-            Interaction(
-                id=r[0],
-                run_id=r[1],
-                wall=r[2],
-                mono=r[3],
-                node=(r[4], r[5]),
-                shown=(r[6], r[7]),
-                winner=r[8],
-                source=r[9],
-                strategy=r[10],
-                person=r[11],
-                room=r[12],
-                event_seq=r[13],
-            )
-            for r in rows
-        ]
+        with self._decoding("an interaction"):
+            return [
+                Interaction(
+                    id=r[0],
+                    run_id=r[1],
+                    wall=r[2],
+                    mono=r[3],
+                    node=(_integer(r[4]), _integer(r[5])),
+                    shown=(_integer(r[6]), _integer(r[7])),
+                    winner=None if r[8] is None else _integer(r[8]),
+                    source=r[9],
+                    strategy=r[10],
+                    person=r[11],
+                    room=r[12],
+                    event_seq=r[13],
+                )
+                for r in rows
+            ]
 
     def vote_counts(self) -> list[VoteCount]:
         """Per room and behaviour: times shown, votes taken part in, wins. Sorted by room
@@ -835,7 +840,8 @@ class Store:
             ORDER BY room IS NOT NULL, room, behavior
             """
         )
-        return [VoteCount(r[0], r[1], r[2], r[3], int(r[4] or 0)) for r in rows]
+        with self._decoding("the vote counts"):
+            return [VoteCount(r[0], _integer(r[1]), r[2], r[3], int(r[4] or 0)) for r in rows]
 
     def totals(self) -> Totals:
         row = self._query(
@@ -850,6 +856,14 @@ class Store:
             """
         )[0]
         return Totals(*(int(v) for v in row))
+
+
+def _integer(value: Any) -> int:
+    """A column this code only ever writes integers to (node, behaviour), checked: SQLite
+    keeps whatever a damaged or hand-edited row holds."""
+    if not isinstance(value, int):
+        raise TypeError(f"expected an integer, found {value!r}")
+    return value
 
 
 def apply_event(cm: ContextMap, event: MapEvent) -> None:

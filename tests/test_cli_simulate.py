@@ -40,3 +40,25 @@ def test_tree_draws_a_mode(capsys):
 def test_run_refuses_the_simulated_backend(capsys):
     assert main(["run"]) == 2
     assert "affecta simulate" in capsys.readouterr().err
+
+
+def test_a_damaged_older_row_fails_the_summary_in_one_line_and_keeps_the_new_run(tmp_path, capsys):
+    import sqlite3
+
+    from app.store import store_path
+
+    state = tmp_path / "state"
+    argv = ["simulate", "--state", str(state), "--minutes", "4", "--seed", "2", "--people", "1",
+            "--room", "2x3", "--no-web", "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    with sqlite3.connect(store_path(state)) as db:
+        db.execute("UPDATE interactions SET room = CAST(x'fffe41' AS TEXT)")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affecta: ") and "Traceback" not in err
+    assert "this run's data was committed" in err
+    with sqlite3.connect(store_path(state)) as db:
+        (runs,) = db.execute("SELECT COUNT(*) FROM runs").fetchone()
+        (mine,) = db.execute("SELECT COUNT(*) FROM measurements WHERE run_id = 2").fetchone()
+    assert runs == 2 and mine > 0  # the second run and its measurements are in the store

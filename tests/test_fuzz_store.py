@@ -160,8 +160,22 @@ def test_a_copy_next_to_the_original_is_untouched(tmp_path, real_store):
         ("UPDATE map_events SET vector = x'00010203040506' WHERE seq = 1", Store.rebuild_map),
         ("UPDATE map_events SET node_row = 77 WHERE kind = 'vote'", Store.rebuild_map),
         ("UPDATE snapshots SET attributes = 'not json'", Store.map_attributes),
+        ("UPDATE interactions SET node_row = 'x'", Store.interactions),
+        (
+            "UPDATE interactions SET shown_second = 'y' WHERE winner IS NULL "
+            "OR winner = shown_first",
+            Store.vote_counts,
+        ),
     ],
-    ids=["text-not-utf8", "raw-not-json", "vector-cut", "vote-off-the-map", "attributes"],
+    ids=[
+        "text-not-utf8",
+        "raw-not-json",
+        "vector-cut",
+        "vote-off-the-map",
+        "attributes",
+        "node-not-a-number",
+        "behaviour-not-a-number",
+    ],
 )
 def test_values_the_integrity_check_misses_are_store_errors(tmp_path, real_store, sql, read):
     import sqlite3

@@ -49,3 +49,49 @@ def test_a_bad_validation_count_is_refused(state, tmp_path, value, capsys):
 def test_no_store_is_a_clear_error(tmp_path, capsys):
     assert main(["report", "--state", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
     assert "no store here" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file"])
+def test_an_out_that_cannot_be_a_directory_is_one_clear_line(state, tmp_path, where, capsys):
+    blocker = tmp_path / "taken"
+    blocker.write_text("a user's file")
+    out = blocker if where == "a file" else blocker / "report"
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affecta: ") and "Traceback" not in err
+    assert str(blocker) in err
+    assert blocker.read_text() == "a user's file"
+
+
+def test_the_summary_line_of_a_room_without_votes_says_so(tmp_path, capsys):
+    from tree_fixtures import open_runtime
+
+    state = tmp_path / "state"
+    rt = open_runtime(state, "explore", people=0)
+    try:
+        rt.run(seconds=120)
+    finally:
+        rt.close()
+    assert main(["report", "--state", str(state), "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "room 2x3: no votes yet (0 votes)" in out and "None" not in out
+
+
+def test_captions_describe_the_stores_own_map_and_draw_no_paper_markers(tmp_path):
+    import dataclasses
+
+    from tree_fixtures import open_runtime, quick_config
+
+    config = quick_config()
+    config = dataclasses.replace(config, map=dataclasses.replace(config.map, rows=4, cols=6))
+    state = tmp_path / "state"
+    rt = open_runtime(state, "train", config=config)
+    try:
+        rt.run(until=lambda r: r.counts.interactions >= 1, seconds=600)
+    finally:
+        rt.close()
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "the trained 4x6 context map" in text and "10x10" not in text
+    assert "diamonds" not in text  # a robot's store report has no paper values to mark

@@ -443,6 +443,10 @@ def test_unreadable_snapshot_is_a_clear_error(tmp_path):
         s._conn.execute("UPDATE snapshots SET blob = ?", (b"PK\x03\x04 not really a zip",))
         with pytest.raises(StoreError, match="a map snapshot is unreadable"):
             s.latest_map()
+        s._conn.execute("UPDATE snapshots SET blob = ?", (b"\x80\x04 a pickle, say",))
+        with pytest.raises(StoreError, match="not a map snapshot") as info:
+            s.latest_map()
+        assert "pickle" not in str(info.value)  # never an invitation to load it unsafely
 
 
 def test_no_map_yet_is_a_clear_error(store):

@@ -60,11 +60,11 @@ def _report(args: argparse.Namespace) -> int:
         summary = write_store_report(state, args.out, validation_votes=votes)
     except (StoreError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    except OSError as exc:  # (the disk filled up, a figure's file is a directory, ...)
+        raise UserError(f"{args.out}: cannot write the report: {exc}") from None
     for room, r in summary["rooms"].items():
-        print(
-            f"room {room}: best {r['best_behavior']}, worst {r['worst_behavior']} "
-            f"({r['votes']} votes)",
-            file=sys.stdout,
-        )
+        best = "no votes yet" if r["best_behavior"] is None else f"best {r['best_behavior']}"
+        worst = "" if r["worst_behavior"] is None else f", worst {r['worst_behavior']}"
+        print(f"room {room}: {best}{worst} ({r['votes']} votes)", file=sys.stdout)
     print(Path(args.out) / REPORT_FILE)
     return 0

@@ -174,7 +174,12 @@ def _simulate_loop(
     wall = time.perf_counter() - start_wall
     simulated = rt.now - start
     table = rt.services.table
-    data = summarise(rt.memory.store, run_id=rt.memory.run_id)
+    try:
+        data = summarise(rt.memory.store, run_id=rt.memory.run_id)
+    except StoreError as exc:  # a damaged older row: this run's own rows are committed
+        raise UserError(
+            f"{exc}; this run's data was committed, but the summary cannot read the store back"
+        ) from None
     report = "\n".join(
         [
             f"simulated {simulated / 60:.1f} min of {args.mode} in the {world.room.name} "

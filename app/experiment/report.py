@@ -23,6 +23,7 @@ from typing import Any
 
 from app.context_map import ContextMap
 from app.experiment import figures
+from app.experiment.outdir import output_dir
 from app.experiment.protocol import ProtocolRun
 from app.experiment.repeats import FINDINGS, MEANS
 from app.experiment.summary import (
@@ -115,13 +116,17 @@ def paper_markers() -> dict[str, dict[int, float]]:
     return out
 
 
-def _figure_section(written: Mapping[str, str]) -> list[str]:
+def _figure_section(written: Mapping[str, str], *, grid: tuple[int, int], paper: bool) -> list[str]:
+    """The figures with captions that say what this report's figures show: the map's own
+    size, and the paper's markers only where they were drawn (a robot's store has none)."""
+    rows, cols = grid
     captions = {
-        "context_map": "Figure 2 (ours): the trained 10x10 context map, each node coloured by "
-        "its normalised time of drive; outlines mark the nodes each training room's "
-        "measurements fall on, stars the validation attempts.",
+        "context_map": f"Figure 2 (ours): the trained {rows}x{cols} context map, each node "
+        "coloured by its normalised time of drive; outlines mark the nodes each training "
+        "room's measurements fall on, stars the validation attempts.",
         "fitness": "Figure 3 (ours): each behaviour's fitness (positive votes / votes) per "
-        "room, with 95% Wilson intervals and wins/votes; diamonds are the paper's values.",
+        "room, with 95% Wilson intervals and wins/votes"
+        + ("; diamonds are the paper's values." if paper else "."),
         "behavior_map": "Figure 4 (ours): the best behaviour of every node of the trained map.",
     }
     lines = ["## Figures", ""]
@@ -154,8 +159,7 @@ def _room_table(stats: Sequence[RoomStats], labels: Mapping[int, str]) -> list[s
 
 def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
     """``summary.json``, the figures and ``report.md`` of ``run`` in ``out``; the summary."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out)
     summary = experiment_summary(run)
     labels = behaviour_names()
     p = run.protocol
@@ -168,9 +172,12 @@ def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
             labels=labels,
         )
         stats = [room_stats(store, r) for r in (p.large_room, p.small_room)]
+        cm = store.latest_map()
     summary["figures"] = written
     write_json(out / SUMMARY_FILE, summary)
-    (out / REPORT_FILE).write_text(run_markdown(summary, stats, written, labels), encoding="utf-8")
+    (out / REPORT_FILE).write_text(
+        run_markdown(summary, stats, written, labels, grid=(cm.rows, cm.cols)), encoding="utf-8"
+    )
     return summary
 
 
@@ -179,6 +186,8 @@ def run_markdown(
     stats: Sequence[RoomStats],
     written: Mapping[str, str],
     labels: Mapping[int, str],
+    *,
+    grid: tuple[int, int],
 ) -> str:
     """``report.md`` of one run: the protocol's counts, ours beside the paper's, the figures."""
     t, v = summary["training"], summary["validation"]
@@ -261,7 +270,7 @@ def run_markdown(
         "",
         *_room_table(stats, labels),
         "",
-        *_figure_section(written),
+        *_figure_section(written, grid=grid, paper=True),
     ]
     return "\n".join(lines) + "\n"
 
@@ -279,8 +288,7 @@ def write_repeats(
     jobs: int | None = None,
 ) -> dict[str, Any]:
     """``summary.json`` and ``report.md`` of a repeat in ``out``; the summary."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out)
     first = next(iter(runs.values()))[0]
     summary = {
         "strategies": list(runs),
@@ -372,8 +380,7 @@ def write_store_report(
     Rooms are the labels the store recorded. ``validation_votes`` = (preferred, observers)
     from a lab's own validation study adds the exact one-sided binomial test.
     """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out)
     labels = behaviour_names()
     with Store.open(store_path(state_dir), create=False, readonly=True) as store:
         if not store.has_map():
@@ -414,7 +421,7 @@ def write_store_report(
         }
     write_json(out / SUMMARY_FILE, summary)
     (out / REPORT_FILE).write_text(
-        store_markdown(summary, stats, written, labels), encoding="utf-8"
+        store_markdown(summary, stats, written, labels, grid=(cm.rows, cm.cols)), encoding="utf-8"
     )
     return summary
 
@@ -424,6 +431,8 @@ def store_markdown(
     stats: Sequence[RoomStats],
     written: Mapping[str, str],
     labels: Mapping[int, str],
+    *,
+    grid: tuple[int, int],
 ) -> str:
     lines = [
         "# Affecta-Context: report of a robot's store",
@@ -451,7 +460,9 @@ def store_markdown(
         for room, v in summary["validation"].items():
             lines.append(
                 f"- {room}: the map's best behaviour at the attempts' nodes: "
-                f"{', '.join(str(p) for p in v['attempt_picks'])}"
+                + ", ".join(
+                    "none (no votes there)" if p is None else str(p) for p in v["attempt_picks"]
+                )
             )
         lines.append("")
     test = summary.get("validation_test")
@@ -463,7 +474,13 @@ def store_markdown(
             f"exact 0.004023).",
             "",
         ]
-    lines += ["## Votes per room", "", *_room_table(stats, labels), "", *_figure_section(written)]
+    lines += [
+        "## Votes per room",
+        "",
+        *_room_table(stats, labels),
+        "",
+        *_figure_section(written, grid=grid, paper=False),
+    ]
     return "\n".join(lines) + "\n"
 
 
