@@ -25,6 +25,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata as metadata
 import logging
+import math
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -275,6 +276,11 @@ def _register(
             except SamplerError as exc:
                 errors.append(f"sampler refused: {exc}")
                 continue
+            except Exception as exc:  # a property that raises, a declaration of a wrong type
+                errors.append(
+                    f"sampler refused: reading its declarations raised {type(exc).__name__}: {exc}"
+                )
+                continue
             if attribute.name in taken:
                 owner = taken[attribute.name].plugin
                 errors.append(
@@ -308,8 +314,16 @@ def _resolve(sampler: Any, plugin: str, config: Config) -> Attribute:
     if not isinstance(enabled, bool):
         raise SamplerError(f"sampler {name!r}: enabled must be true or false, got {enabled!r}")
     budget = getattr(sampler, "budget_s", DEFAULT_BUDGET_S)
-    if isinstance(budget, bool) or not isinstance(budget, int | float) or not budget > 0:
-        raise SamplerError(f"sampler {name!r}: budget_s must be a number > 0, got {budget!r}")
+    if (
+        isinstance(budget, bool)
+        or not isinstance(budget, int | float)
+        or not budget > 0
+        or not math.isfinite(budget)
+    ):
+        raise SamplerError(
+            f"sampler {name!r}: budget_s must be a finite number > 0 (the longest one sample "
+            f"may take), got {budget!r}"
+        )
     weight = check_weight(getattr(sampler, "weight", None), f"sampler {name!r}")
     if section.bounds is not None:
         bounds = expand_bounds(section.bounds, len(bounds), name)

@@ -179,7 +179,13 @@ def check_sampler(
     unit = getattr(sampler, "unit", None)
     if not isinstance(unit, str):
         raise SamplerError(f"sampler {name!r}: unit must be a string, got {unit!r}")
-    dims = tuple(getattr(sampler, "dimensions", ()) or ())
+    declared = getattr(sampler, "dimensions", ()) or ()
+    if isinstance(declared, str | bytes) or not isinstance(declared, Sequence):
+        raise SamplerError(
+            f"sampler {name!r}: dimensions must be a tuple of names (like ('cos', 'sin'); "
+            f"a single name needs its comma: ('cos',)), got {declared!r}"
+        )
+    dims = tuple(declared)
     for d in dims:
         if not isinstance(d, str) or not _NAME_RE.match(d):
             raise SamplerError(f"sampler {name!r}: dimension names must be snake_case, got {d!r}")
@@ -295,11 +301,19 @@ def check_reading(attribute: Attribute, value: Any) -> tuple[float, ...]:
     for v in values:
         if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
             raise ValueError(f"returned {value!r} ({type(v).__name__}), expected a number")
-        f = float(v)
+        try:
+            f = float(v)
+        except OverflowError:  # an int beyond any float (10**400, say)
+            raise ValueError(f"returned {_short(value)}, too large for a number") from None
         if not math.isfinite(f):
             raise ValueError(f"returned {value!r}, which is not finite")
         out.append(f)
     return tuple(out)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _stop_base(robot: Any) -> None:
@@ -398,6 +412,14 @@ class SampleRun:
             self._fail(attribute, f"poll() {exc}", cancel=True)
             return
         self._readings[attribute.name] = reading
+        if getattr(getattr(self._robot, "base", None), "moving", False):
+            # the next sampler must find the robot as its contract says: nobody else drives
+            log.warning(
+                "plugin %s: attribute %s left the wheels running; stopped them",
+                attribute.plugin,
+                attribute.name,
+            )
+            _stop_base(self._robot)
         self._next()
 
     def _fail(self, attribute: Attribute, problem: str, *, cancel: bool) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import textwrap
 
 import pytest
@@ -187,8 +188,11 @@ def test_a_hook_returning_something_other_than_a_list_is_refused(result):
         ({"weight": -1.0}, "weight must be finite and >= 0"),
         ({"weight": "heavy"}, "weight must be a number"),
         ({"enabled": "yes"}, "enabled must be true or false"),
-        ({"budget_s": 0}, "budget_s must be a number > 0"),
+        ({"budget_s": 0}, "budget_s must be a finite number > 0"),
+        ({"budget_s": math.inf}, "budget_s must be a finite number > 0"),
         ({"dimensions": ("cos", "cos")}, "unique"),
+        ({"dimensions": "cos"}, "a single name needs its comma"),  # ("cos") without a comma
+        ({"dimensions": 2}, "dimensions must be a tuple of names"),
     ],
 )
 def test_samplers_breaking_the_protocol_are_refused_with_the_reason(attrs, problem):
@@ -274,3 +278,33 @@ def test_errors_are_logged_at_error_level(caplog):
     caplog.set_level(logging.ERROR)
     load_plugins(autoload=False, builtins=(("ghost", "no_such_module_here"),))
     assert any(r.levelno == logging.ERROR and "ghost" in r.getMessage() for r in caplog.records)
+
+
+def test_a_sampler_whose_declaration_raises_is_refused_not_a_crash():
+    class Unplugged:
+        name = "light_level"
+        unit = "lx"
+        weight = 1.0
+
+        @property
+        def bounds(self):
+            raise RuntimeError("light sensor not connected")
+
+        def start(self, robot, clock):
+            pass
+
+        def poll(self):
+            return 1.0
+
+        def cancel(self):
+            pass
+
+    class P:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return [Unplugged(), make_sampler("fine")]
+
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("p", P())])
+    (error,) = plugins.plugins[0].errors
+    assert "RuntimeError: light sensor not connected" in error
+    assert list(plugins.attributes) == ["fine"]

@@ -209,6 +209,7 @@ def test_a_sampler_raising_in_cancel_too_is_contained(caplog):
         (True, "expected a number"),
         ([1.0], "expected a number"),
         (np.float64("nan"), "not finite"),
+        pytest.param(10**400, "too large for a number", id="an-int-beyond-any-float"),
     ],
 )
 def test_bad_readings_are_missing_and_logged(value, problem, caplog):
@@ -348,3 +349,58 @@ def test_a_plugin_that_fails_to_import_leaves_the_builtins_measuring(tmp_path, m
             robot.poll()
     assert sample.complete and not np.isnan(sample.vector).any()
     assert sample.dimensions == plugins.dimensions
+
+
+class DrivesThenReads:
+    """Drives while it measures and returns its reading with the wheels still turning."""
+
+    name = "careless"
+    unit = "s"
+    bounds = (0.0, 10.0)
+    weight = 1.0
+    budget_s = 3.0
+
+    def start(self, robot, clock):
+        self.robot, self.clock, self.t0 = robot, clock, clock.now()
+        robot.base.drive_straight(100)
+
+    def poll(self):
+        if self.clock.now() - self.t0 < 0.5:
+            self.robot.base.drive_straight(100)
+            return None
+        return 0.5  # and forgets to stop
+
+    def cancel(self):
+        pass
+
+
+class StandsStill:
+    """Notes whether the wheels turn on each of its polls (it needs the robot still)."""
+
+    name = "still"
+    unit = "u"
+    bounds = (0.0, 1.0)
+    weight = 1.0
+    budget_s = 3.0
+
+    def start(self, robot, clock):
+        self.roomba, self.polls, self.moving = robot.sim.roomba, 0, []
+
+    def poll(self):
+        self.polls += 1
+        self.moving.append(self.roomba.wheel_velocities != (0, 0))
+        return 0.5 if self.polls >= 5 else None
+
+    def cancel(self):
+        pass
+
+
+def test_a_sampler_that_leaves_the_wheels_running_is_stopped_before_the_next(caplog):
+    from app.testing import measure, simulated_robot
+
+    still = StandsStill()
+    with simulated_robot("4x4") as robot:
+        (sample,) = measure([DrivesThenReads(), still], robot=robot)
+    assert sample.raw == {"careless": 0.5, "still": 0.5}
+    assert still.moving and not any(still.moving)  # never measured on a moving robot
+    assert "attribute careless left the wheels running" in caplog.text
