@@ -106,6 +106,25 @@ class BehaviorTable:
 DEFAULT_FILE = "behaviors.toml"
 
 
+def configured_behavior_table(config: Any) -> BehaviorTable:
+    """The table ``[tree] behaviors_file`` names (the built-in one if none).
+
+    A relative path is read from the directory of the config file that names it, not from the
+    working directory (a service's is ``/``); errors name the key.
+    """
+    name = config.tree.behaviors_file
+    if name is None:
+        return load_behavior_table(None)
+    path = Path(name).expanduser()
+    source = Path(config.source)
+    if not path.is_absolute() and source.is_file():
+        path = source.parent / path
+    try:
+        return load_behavior_table(path)
+    except BehaviorTableError as exc:
+        raise BehaviorTableError(f"tree.behaviors_file = {name!r}: {exc}") from None
+
+
 def load_behavior_table(path: str | Path | None = None) -> BehaviorTable:
     """Read and check the behaviour table (``None``: the built-in ``app/data/behaviors.toml``)."""
     if path is None:

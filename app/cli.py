@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import math
+import os
 import pkgutil
 import sys
 from collections.abc import Callable, Sequence
@@ -49,6 +51,28 @@ def add_state_option(parser: argparse.ArgumentParser, required: bool = False) ->
         help="state directory holding the robot's store "
         "(default: $AFFECTA_STATE_DIR, else the platform's user state directory)",
     )
+
+
+def seed_value(text: str) -> int:
+    """argparse ``type`` of a ``--seed``: an integer >= 0 (what numpy's seeding takes)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, not {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, not {value}")
+    return value
+
+
+def positive_number(text: str) -> float:
+    """argparse ``type`` of a length or rate: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, not {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, not {text}")
+    return value
 
 
 class _Parser(argparse.ArgumentParser):
@@ -101,7 +125,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if handler is None:
         parser.print_help()
         return 2
-    return call_handler(handler, args)
+    try:
+        return call_handler(handler, args)
+    except BrokenPipeError:  # `affecta status | head`: the reader had enough, not an error
+        # Python's recipe: point stdout at devnull so the flush at exit cannot fail again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 def call_handler(handler: Handler, args: argparse.Namespace) -> int:

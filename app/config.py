@@ -14,6 +14,7 @@ restricts a string.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 import types
@@ -85,6 +86,27 @@ def parse_room(text: str) -> tuple[float, float]:
     return width, depth
 
 
+#: The largest side of a context map: the paper's is 10; a side of 256 is 65,536 nodes, far
+#: more contexts than a robot meets, and a typo like 100000 would ask for gigabytes.
+MAX_MAP_SIDE = 256
+
+
+def _map_side(value: Any) -> str | None:
+    if 1 <= value <= MAX_MAP_SIDE:
+        return None
+    return f"must be in 1..{MAX_MAP_SIDE}, got {value!r}"
+
+
+def _seed(value: Any) -> str | None:
+    return None if value >= 0 else f"a seed must be >= 0, got {value!r}"
+
+
+def _beta_prior(value: Any) -> str | None:
+    if all(math.isfinite(v) and v > 0 for v in value):
+        return None
+    return f"both values (alpha, beta) must be finite and > 0, got {list(value)!r}"
+
+
 def _opt(check: Check | None = None, choices: tuple[str, ...] | None = None) -> dict[str, Any]:
     meta: dict[str, Any] = {}
     if check is not None:
@@ -98,13 +120,13 @@ def _opt(check: Check | None = None, choices: tuple[str, ...] | None = None) -> 
 class MapConfig:
     """The context map (the paper's 10x10 weighted SOM)."""
 
-    rows: int = field(default=10, metadata=_opt(_positive))
-    cols: int = field(default=10, metadata=_opt(_positive))
+    rows: int = field(default=10, metadata=_opt(_map_side))
+    cols: int = field(default=10, metadata=_opt(_map_side))
     learning_rate: float = field(default=0.5, metadata=_opt(_unit_open))
     #: Nodes further than this many grid steps from the winner are left alone; None = no cut.
     radius: float | None = field(default=None, metadata=_opt(_non_negative))
     #: Seed of the initial random vectors; None = fresh randomness.
-    seed: int | None = None
+    seed: int | None = field(default=None, metadata=_opt(_seed))
 
 
 @dataclass(frozen=True)
@@ -129,7 +151,7 @@ class LearningConfig:
         default="thompson", metadata=_opt(choices=("thompson", "paper", "uniform"))
     )
     #: Beta prior of the Thompson strategy (alpha, beta), in votes.
-    prior: tuple[float, float] = (1.0, 1.0)
+    prior: tuple[float, float] = field(default=(1.0, 1.0), metadata=_opt(_beta_prior))
     paper: PaperStrategyConfig = field(default_factory=PaperStrategyConfig)
 
 
@@ -199,7 +221,7 @@ class RobotSimConfig:
     #: The room it drives in: a paper room label ("6x5", "2x3", "4x4") or any WIDTHxDEPTH.
     room: str = field(default="6x5", metadata=_opt(_room))
     #: Seed of every simulated device's randomness; None = fresh randomness.
-    seed: int | None = None
+    seed: int | None = field(default=None, metadata=_opt(_seed))
 
 
 @dataclass(frozen=True)
@@ -429,6 +451,7 @@ class TreeConfig:
     )
     thanks: str = field(default="Thank you!", metadata=_opt(_not_blank))
     #: The behaviour table (movement, gesture, face, audio per intensity); None = built-in.
+    #: A relative path is read from the config file's directory.
     behaviors_file: str | None = None
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
@@ -443,7 +466,7 @@ class RuntimeConfig:
     #: Write every behaviour status change to ``transitions.jsonl`` in the state directory.
     transitions: bool = True
     #: Seed of the tree's own randomness (strategy choices); None = fresh randomness.
-    seed: int | None = None
+    seed: int | None = field(default=None, metadata=_opt(_seed))
 
 
 @dataclass(frozen=True)
@@ -461,7 +484,7 @@ class SimConfig:
     #: Length of ``affecta simulate`` in simulated minutes.
     minutes: float = field(default=30.0, metadata=_opt(_positive))
     #: Seed of the people (arrivals, preferences, votes); None = ``robot.sim.seed``.
-    seed: int | None = None
+    seed: int | None = field(default=None, metadata=_opt(_seed))
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import Config, config_to_dict
+from app.config import Config, ConfigError, config_to_dict
 from app.context_map import ContextMap
 from app.plugins import Plugins
 from app.sampling import Attribute
@@ -39,8 +39,10 @@ def new_map_factory(config: Config, plugins: Plugins) -> Callable[[], ContextMap
     dims = plugins.dimensions
     weights = plugins.weights
     if not dims:
-        raise ValueError(
-            "no attribute is enabled: enable one in the config ([attributes.NAME] enabled = true)"
+        raise ConfigError(
+            config.source,
+            "attributes",
+            "no attribute is enabled: a map needs at least one ([attributes.NAME] enabled = true)",
         )
 
     def factory() -> ContextMap:

@@ -249,6 +249,12 @@ def _register(
         return _refuse(
             c, f"the plugin name {c.name!r} is already taken by {_describe(other)}; rename it"
         )
+    if pm.is_registered(c.obj):  # one module under two entry-point names
+        return _refuse(
+            c,
+            f"{_describe(c.obj)} is already registered as plugin "
+            f"{pm.get_name(c.obj)!r}; give it one entry point",
+        )
     try:
         pm.register(c.obj, name=c.name)
     except Exception as exc:  # pluggy's validation: unknown arguments, registered twice, ...

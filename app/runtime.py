@@ -49,7 +49,7 @@ import py_trees
 from py_trees.common import Status
 
 from app import systemd
-from app.behavior_table import load_behavior_table
+from app.behavior_table import configured_behavior_table
 from app.clock import Clock, MonotonicClock, VirtualClock
 from app.config import Config, config_to_dict
 from app.events import EventHub
@@ -301,7 +301,7 @@ class Runtime:
         opened so far is closed again.
         """
         from app.hardware import build_robot
-        from app.map_attributes import new_map_factory
+        from app.map_attributes import check_stored_map, new_map_factory
         from app.memory import Memory
         from app.plugins import load_plugins
         from app.store import Store, store_path
@@ -316,10 +316,12 @@ class Runtime:
         if not simulated and world is not None:
             raise ValueError("a SimWorld only goes with a simulated robot (robot.backend = 'sim')")
         root = create_tree(config, mode)  # checks the mode before anything is opened
-        table = load_behavior_table(config.tree.behaviors_file)
+        table = configured_behavior_table(config)
         plugins = load_plugins(config)
         attributes = plugins.enabled
         factory = new_map_factory(config, plugins)
+        strategy = make_strategy(config.learning)  # (before the store: a refusal writes nothing)
+        rng = np.random.default_rng(config.runtime.seed)
         if clock is None:
             clock = VirtualClock() if simulated else MonotonicClock()
         state = Path(state_dir)
@@ -338,6 +340,7 @@ class Runtime:
                 closers.append(world.close)
             store = Store.open(store_path(state))
             closers.append(store.close)
+            check_stored_map(store, plugins, state)  # (says how: map extend, a plugin back)
             totals = store.totals()
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
             memory = Memory.open(
@@ -357,7 +360,6 @@ class Runtime:
                     resumed.interactions,
                     resumed.votes,
                 )
-            seed = config.runtime.seed
             if room is None and world is not None:
                 room_of: Callable[[], str | None] = lambda: world.room_label  # noqa: E731
             else:
@@ -368,12 +370,12 @@ class Runtime:
                 robot=robot,
                 clock=clock,
                 memory=memory,
-                strategy=make_strategy(config.learning),
+                strategy=strategy,
                 votebox=votebox,
                 hub=hub,
                 table=table,
                 attributes=attributes,
-                rng=np.random.default_rng(seed),
+                rng=rng,
                 room=room_of,
             )
             runtime = cls(

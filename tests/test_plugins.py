@@ -308,3 +308,17 @@ def test_a_sampler_whose_declaration_raises_is_refused_not_a_crash():
     (error,) = plugins.plugins[0].errors
     assert "RuntimeError: light sensor not connected" in error
     assert list(plugins.attributes) == ["fine"]
+
+
+def test_one_module_under_two_entry_points_is_refused_in_one_sentence(site):
+    root = site("affecta-thing", "affecta_thing", sampler_source("thing_size"))
+    info = next(root.glob("affecta_thing-*.dist-info"))
+    (info / "entry_points.txt").write_text(
+        "[affecta]\naffecta_thing = affecta_thing\nthing_again = affecta_thing\n"
+    )
+    plugins = load_plugins(autoload=True, builtins=())
+    infos = {p.name: p for p in only_external(plugins)}
+    assert list(plugins.attributes) == ["thing_size"]  # the first registration stands
+    (error,) = infos["thing_again"].errors
+    assert "already registered as plugin 'affecta_thing'" in error
+    assert "\n" not in error and "{" not in error  # not pluggy's dump of the registry

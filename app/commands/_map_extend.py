@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from app.cli import UserError, add_config_option
+from app.cli import UserError, add_config_option, seed_value
 from app.commands._common import config_from_args
 from app.map_attributes import extend_store
 from app.plugins import load_plugins
@@ -41,7 +41,7 @@ def register_extend(actions: argparse._SubParsersAction) -> None:
         metavar="X",
         help="value in [0, 1] every node gets in the new dimension (default: uniform random)",
     )
-    extend.add_argument("--seed", type=int, help="seed of the random fill")
+    extend.add_argument("--seed", type=seed_value, help="seed of the random fill")
     add_config_option(extend)
     extend.set_defaults(handler=_extend)
 

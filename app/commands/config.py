@@ -20,7 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _show(args: argparse.Namespace) -> int:
+    from app.map_attributes import new_map_factory
+    from app.plugins import load_plugins
+
     config = config_from_args(args)
+    # what a run checks beyond the file itself: every [attributes.NAME] has a plugin, and at
+    # least one attribute is left enabled (so a config that shows is one a run accepts)
+    new_map_factory(config, load_plugins(config))
     data = config_to_dict(config)
     if args.json:
         print(json.dumps(data, indent=2))

@@ -16,7 +16,7 @@ import sys
 import time
 from typing import Any
 
-from app.cli import UserError, add_config_option
+from app.cli import UserError, add_config_option, seed_value
 from app.commands._common import config_from_args
 from app.learning import STRATEGIES
 
@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_option(p)
     p.add_argument(
         "--seed",
-        type=int,
+        type=seed_value,
         default=1,
         help="seed of the run, or the first seed of a repeat (default: 1)",
     )

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from app.cli import UserError
+from app.cli import UserError, seed_value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,7 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="small",
         help="small fits CI (about a minute on 2 cores); large runs more of everything",
     )
-    p.add_argument("--seed", type=int, default=1, help="seed of the whole campaign (default 1)")
+    p.add_argument(
+        "--seed", type=seed_value, default=1, help="seed of the whole campaign (default 1)"
+    )
     p.add_argument(
         "--jobs",
         type=int,

@@ -19,7 +19,7 @@ import tty
 from pathlib import Path
 from types import FrameType
 
-from app.cli import UserError
+from app.cli import UserError, seed_value
 from app.clock import MonotonicClock
 from app.hardware.sim_roomba import Pose, SimRoomba
 from app.sim.room import room_from_label
@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "pseudo-terminal until SIGINT/SIGTERM.",
     )
     parser.add_argument("--room", default="6x5", help="room WIDTHxDEPTH in metres (default 6x5)")
-    parser.add_argument("--seed", type=int, default=None, help="random seed (junk bytes)")
+    parser.add_argument("--seed", type=seed_value, default=None, help="random seed (junk bytes)")
     parser.add_argument(
         "--pose",
         metavar="X,Y,THETA",

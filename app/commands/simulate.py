@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.cli import UserError, add_config_option, add_state_option
+from app.cli import UserError, add_config_option, add_state_option, positive_number, seed_value
 from app.commands._common import StartupSignals, config_from_args
 from app.config import Config, parse_room
 from app.learning import STRATEGIES
@@ -37,9 +37,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_state_option(p)
     p.add_argument("--room", help="room WIDTHxDEPTH in metres; 6x5, 2x3 and 4x4 are the paper's")
     p.add_argument("--mode", choices=MODES, default="train", help="which tree (default: train)")
-    p.add_argument("--minutes", type=float, help="simulated minutes (default: [sim] minutes, 30)")
+    p.add_argument(
+        "--minutes", type=positive_number, help="simulated minutes (default: [sim] minutes, 30)"
+    )
     p.add_argument("--people", type=int, help="people who come, one after another (default: 3)")
-    p.add_argument("--seed", type=int, help="seed everything (room, people, map, choices)")
+    p.add_argument("--seed", type=seed_value, help="seed everything (room, people, map, choices)")
     p.add_argument("--strategy", choices=sorted(STRATEGIES), help="learning strategy")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     p.add_argument(

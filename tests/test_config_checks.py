@@ -1,0 +1,156 @@
+"""Config values that every run would refuse are refused where the config is read: one line
+naming the key, exit status 2, and nothing written to the robot's store."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+from tree_fixtures import open_runtime
+
+from app.cli import main
+from app.config import ConfigError, config_from_dict
+from app.store import Store, store_path
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"map": {"seed": -1}}, "map.seed"),
+        ({"runtime": {"seed": -1}}, "runtime.seed"),
+        ({"robot": {"sim": {"seed": -1}}}, "robot.sim.seed"),
+        ({"sim": {"seed": -1}}, "sim.seed"),
+        ({"learning": {"prior": [0.0, 0.0]}}, "learning.prior"),
+        ({"learning": {"prior": [-1.0, 1.0]}}, "learning.prior"),
+        ({"map": {"rows": 100000}}, "map.rows"),
+        ({"map": {"cols": 2**63 - 1}}, "map.cols"),
+    ],
+)
+def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(data, "robot.toml")
+    assert info.value.key == key
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _runs(state):
+    if not store_path(state).exists():
+        return 0
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        return store.run_count()
+
+
+@pytest.mark.parametrize(
+    ("toml", "message"),
+    [
+        ("[runtime]\nseed = -1\n", "runtime.seed: a seed must be >= 0"),
+        ("[learning]\nprior = [0.0, 0.0]\n", "learning.prior: both values"),
+        (
+            "[attributes.time_of_drive]\nenabled = false\n[attributes.audio_level]\n"
+            "enabled = false\n[attributes.room_colour]\nenabled = false\n",
+            "attributes: no attribute is enabled",
+        ),
+    ],
+)
+def test_simulate_refuses_them_in_one_line_and_records_no_run(tmp_path, capsys, toml, message):
+    state = tmp_path / "state"
+    assert main(["simulate", "--state", str(state), "--minutes", "1", "--no-web", "--quiet"]) == 0
+    capsys.readouterr()
+    runs = _runs(state)
+    config = _write(tmp_path, toml)
+    argv = ["simulate", "--config", config, "--state", str(state), "--minutes", "1", "--no-web"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert _runs(state) == runs
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["simulate", "--seed", "-1"], "a seed is an integer >= 0"),
+        (["simulate", "--minutes", "inf"], "expected a finite number > 0"),
+        (["experiment", "--seed", "-3"], "a seed is an integer >= 0"),
+    ],
+)
+def test_bad_seeds_and_lengths_on_the_command_line_are_usage_errors(tmp_path, argv, message):
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--state" if argv[0] == "simulate" else "--out", str(tmp_path / "x")])
+    assert info.value.code == 2
+
+
+def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):
+    config = _write(tmp_path, "[attributes.nope]\nweight = 2.0\n")
+    assert main(["config", "show", "--config", config]) == 2
+    err = capsys.readouterr().err
+    assert "attributes.nope" in err and "Traceback" not in err
+    fine = _write(tmp_path, "[map]\nrows = 12\n")
+    assert main(["config", "show", "--config", fine]) == 0
+    assert "rows = 12" in capsys.readouterr().out
+
+
+def test_resuming_a_map_without_a_now_enabled_attribute_says_how_to_extend_it(tmp_path):
+    import dataclasses
+
+    from tree_fixtures import quick_config
+
+    from app.config import AttributeConfig
+    from app.map_attributes import MapLayoutError
+
+    state = tmp_path / "state"
+    open_runtime(state, "explore", people=0).close()  # time of drive only
+    config = quick_config()
+    attributes = dict(config.attributes)
+    attributes["audio_level"] = AttributeConfig(enabled=True)
+    more = dataclasses.replace(config, attributes=attributes)
+    runs = _runs(state)
+    with pytest.raises(MapLayoutError) as info:
+        open_runtime(state, "explore", people=0, config=more)
+    assert f"affecta map extend --state {state} --attribute audio_level" in str(info.value)
+    assert _runs(state) == runs
+
+
+def test_a_relative_behaviors_file_is_read_beside_the_config_file(tmp_path, capsys):
+    from importlib import resources
+
+    (tmp_path / "conf").mkdir()
+    table = resources.files("app.data").joinpath("behaviors.toml").read_text(encoding="utf-8")
+    (tmp_path / "conf" / "mine.toml").write_text(table)
+    config = tmp_path / "conf" / "robot.toml"
+    config.write_text('[tree]\nbehaviors_file = "mine.toml"\n')
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    argv = ["simulate", "--config", str(config), "--state", str(tmp_path / "s"),
+            "--minutes", "1", "--no-web", "--quiet"]  # fmt: skip
+    cwd = os.getcwd()
+    os.chdir(elsewhere)
+    try:
+        assert main(argv) == 0, capsys.readouterr().err
+        config.write_text('[tree]\nbehaviors_file = "missing.toml"\n')
+        assert main(argv) == 2
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err
+    assert "tree.behaviors_file = 'missing.toml'" in err and "no such file" in err
+
+
+def test_output_cut_short_by_its_reader_is_not_a_traceback(tmp_path):
+    import json
+
+    state = tmp_path / "state"
+    open_runtime(state, "explore", people=0).close()
+    with (state / "transitions.jsonl").open("a", encoding="utf-8") as log:
+        for tick in range(1, 5001):  # far more than a pipe holds, so the writer meets EPIPE
+            t = {"tick": tick, "t": tick / 10, "node": "Measure context", "from": "RUNNING",
+                 "to": "SUCCESS"}  # fmt: skip
+            log.write(json.dumps(t) + "\n")
+    shell = f"{sys.executable} -m app status --state {state} --transitions | head -n 1 >/dev/null"
+    done = subprocess.run(["sh", "-c", shell], capture_output=True, text=True)
+    assert "Traceback" not in done.stderr and "BrokenPipeError" not in done.stderr, done.stderr
