@@ -786,7 +786,7 @@ class Store:
                 room=r[5],
                 raw=json.loads(r[6]),
                 vector=tuple(decode_vector(r[7]).tolist()),
-                node=(r[8], r[9]),
+                node=(_integer(r[8]), _integer(r[9])),
                 learned=bool(r[10]),
                 event_seq=r[11],
             )

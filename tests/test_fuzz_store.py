@@ -161,6 +161,7 @@ def test_a_copy_next_to_the_original_is_untouched(tmp_path, real_store):
         ("UPDATE map_events SET node_row = 77 WHERE kind = 'vote'", Store.rebuild_map),
         ("UPDATE snapshots SET attributes = 'not json'", Store.map_attributes),
         ("UPDATE interactions SET node_row = 'x'", Store.interactions),
+        ("UPDATE measurements SET node_col = 2.5", Store.measurements),
         (
             "UPDATE interactions SET shown_second = 'y' WHERE winner IS NULL "
             "OR winner = shown_first",
@@ -174,6 +175,7 @@ def test_a_copy_next_to_the_original_is_untouched(tmp_path, real_store):
         "vote-off-the-map",
         "attributes",
         "node-not-a-number",
+        "measured-node-not-an-integer",
         "behaviour-not-a-number",
     ],
 )
