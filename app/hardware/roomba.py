@@ -16,7 +16,12 @@ bump does not stop the robot and there is no command timeout):
 * no drive command for ``command_timeout_s`` while moving stops them (``timeout-stop``):
   callers re-send their drive command as a keep-alive;
 * a serial error marks the link ``down``, and the driver reconnects with back-off and sends
-  Start, Safe and the stream request again (``link-down``/``link-up``).
+  Start, Safe and the stream request again (``link-down``/``link-up``);
+* a robot that falls silent while the link stays up (it reset after a brown-out or a
+  bump of its battery, went to sleep, or another program paused its stream) gets Start,
+  Safe and the stream request again after ``MUTE_RESYNC_S`` without a frame, then with the
+  same back-off (``resync``, logged as a warning each time, so a service that stands still
+  says why).
 
 The reader runs in a thread in real time; with a virtual clock the owner calls :meth:`poll`
 every tick instead, which makes the whole loop deterministic in simulation.
@@ -97,6 +102,7 @@ EVENT_KINDS: tuple[str, ...] = (
     "runaway-stop",
     "link-down",
     "link-up",
+    "resync",
 )
 
 #: How long the real robot wants between Start and the next command.
@@ -105,6 +111,9 @@ START_SETTLE_S = 0.02
 BRC_PULSE_S = 0.1
 #: How long the threaded reader blocks in one read (its watchdog period).
 READER_PERIOD_S = 0.005
+#: Seconds without a valid frame, link up, before the driver handshakes again (the stream
+#: comes every 15 ms: a second of silence is a robot that reset or was taken over, not noise).
+MUTE_RESYNC_S = 1.0
 
 
 class RoombaError(HardwareError):
@@ -325,6 +334,8 @@ class _PacketView(Mapping[int, int]):
 
 #: OI modes in which the robot obeys drive commands.
 _IN_CONTROL = frozenset({oi.MODE_SAFE, oi.MODE_FULL})
+#: Driver events logged as warnings (the others, bumps and the like, at info).
+_WARNING_EVENTS = frozenset({"stale-stop", "runaway-stop", "resync", "safe-mode-lost"})
 
 #: SensorState fields that are a packet's raw value.
 _PLAIN_FIELDS: tuple[tuple[str, int], ...] = (
@@ -499,6 +510,10 @@ class Roomba:
         self._reconnects = 0
         self._backoff = self.reconnect_backoff_s[0]
         self._next_reconnect = 0.0
+        # a silent robot on a live link: handshakes sent, and when the next may go
+        self._resyncs = 0
+        self._resync_backoff = MUTE_RESYNC_S
+        self._next_resync = 0.0
         self._events: deque[RoombaEvent] = deque(maxlen=max_events)
         self._listeners: list[EventListener] = []
         self._thread: threading.Thread | None = None
@@ -754,6 +769,7 @@ class Roomba:
         """The per-frame path of :meth:`_process` for frames (or answers) already cut."""
         if batch:
             self._last_frame_time = now
+            self._resync_backoff = MUTE_RESYNC_S
             layout = self._layout
             i_bumps = layout.bumps
             c0, c1, c2, c3 = layout.cliffs
@@ -863,6 +879,8 @@ class Roomba:
         return ",".join(names)
 
     def _watchdog(self, now: float) -> None:
+        if now - self._last_frame_time > MUTE_RESYNC_S and now >= self._next_resync:
+            self._resync(now)
         if self._commanded == (0, 0):
             return
         if now - self._last_frame_time > self.stale_limit_s:
@@ -889,6 +907,26 @@ class Roomba:
         self._backoff = self.reconnect_backoff_s[0]
         self._next_reconnect = now + self._backoff
         self._emit(now, "link-down", str(exc))
+
+    def _resync(self, now: float) -> None:
+        """The link is up but the robot says nothing: Start, Safe and the stream again."""
+        silent = now - self._last_frame_time
+        self._next_resync = now + self._resync_backoff
+        self._resync_backoff = min(self._resync_backoff * 2, self.reconnect_backoff_s[1])
+        self._commanded = (0, 0)  # (a robot that restarted stands; one taken over is stopped)
+        try:
+            self._handshake()
+        except (OSError, ValueError) as exc:
+            self._link_lost(exc)
+            return
+        self._resyncs += 1
+        self._emit(
+            now,
+            "resync",
+            f"no sensor data for {silent:.1f} s with the link up (robot reset or asleep, or "
+            f"another program paused it); sent Start, Safe and the stream request again "
+            f"(#{self._resyncs})",
+        )
 
     def _maybe_reconnect(self, now: float) -> None:
         if self._link_state != "down" or now < self._next_reconnect:
@@ -922,7 +960,9 @@ class Roomba:
     def _emit(self, now: float, kind: str, detail: str) -> None:
         event = RoombaEvent(now, kind, detail)
         self._events.append(event)
-        log.info("base: %s %s", kind, detail)
+        # bumps are the measurement's daily bread; a silent robot is what an operator must see
+        level = logging.WARNING if kind in _WARNING_EVENTS else logging.INFO
+        log.log(level, "base: %s %s", kind, detail)
         for listener in list(self._listeners):
             try:
                 listener(event)
