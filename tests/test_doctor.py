@@ -129,6 +129,24 @@ def test_robot_served_by_roomba_sim_answers_and_is_left_passive(tmp_path, capsys
         assert final["mode"] == oi.MODE_PASSIVE and final["wheels_mm_s"] == [0, 0]
 
 
+def test_doctor_while_the_app_drives_the_robot_says_busy_and_leaves_it_alone(tmp_path, capsys):
+    from app.hardware.roomba import Roomba
+
+    status = tmp_path / "status.json"
+    with roomba_sim_on_a_pty(status, "--seed", "1") as port, Roomba(port) as running:
+        cfg = write_config(tmp_path, {"robot": {"backend": "roomba", "port": port}, **SIM_DEVICES})
+        code, lines, _ = doctor_cli(capsys, "--config", str(cfg))
+        robot = line_of(lines, "robot")
+        assert code == 1 and robot.startswith("✗") and "in use by another program" in robot
+        time.sleep(0.1)  # the simulator writes its status every 20 ms
+        # the app's robot is as it was: Safe and streaming (a doctor that handshook would
+        # have left it Passive with its stream paused)
+        assert json.loads(status.read_text())["mode"] == oi.MODE_SAFE
+        seq = running.state.seq
+        time.sleep(0.1)
+        assert running.state.seq > seq and running.link_state == "up"
+
+
 def test_a_stop_guard_that_cannot_arm_is_a_failed_check_with_its_reason(monkeypatch):
     from app.hardware import stop_guard
 

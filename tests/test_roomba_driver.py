@@ -513,3 +513,23 @@ def test_a_stop_the_robot_never_heard_is_sent_again_once_it_answers():
             assert "runaway-stop" in [e.kind for e in base.events]
     finally:
         unregister_sim("runaway-test")
+
+
+def test_a_second_driver_on_the_robots_port_is_refused_and_the_first_keeps_it(
+    tmp_path: Path,
+) -> None:
+    """``affecta doctor`` or a second ``affecta run`` must not handshake the robot away from
+    the app that drives it: the port's advisory lock refuses them."""
+    proc, port, status = _start_sim(tmp_path)
+    try:
+        with Roomba(port) as first:
+            with pytest.raises(RoombaError, match="in use by another program"):
+                Roomba(port).open()
+            first.drive_straight(150)
+            time.sleep(0.3)
+            assert _status(status)["mode"] == oi.MODE_SAFE  # still the first one's robot
+            assert _status(status)["wheels_mm_s"] == [150, 150]
+        with Roomba(port) as second:  # released on close
+            assert second.state is not None
+    finally:
+        assert _stop_sim(proc) == 0

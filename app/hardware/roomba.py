@@ -123,6 +123,16 @@ class RoombaError(HardwareError):
         super().__init__("base", problem, fix)
 
 
+class PortBusy(OSError):
+    """The robot's port is held by another program (its advisory lock is taken)."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(
+            f"{url} is in use by another program (another 'affecta run', the service, or "
+            f"'affecta doctor'); stop it first, or see who has it with: fuser -v {url}"
+        )
+
+
 class MotionRefused(RuntimeError):
     """A drive command the driver will not send; ``reason`` says why.
 
@@ -537,6 +547,10 @@ class Roomba:
             try:
                 self._serial = self._open_port()
                 self._handshake()
+            except PortBusy as exc:
+                raise RoombaError(
+                    str(exc), "two programs on one robot fight over it: stop the other one"
+                ) from exc
             except (OSError, ValueError) as exc:  # SerialException is an OSError
                 self._close_port()
                 raise RoombaError(
@@ -613,10 +627,19 @@ class Roomba:
             baudrate=self.baudrate,
             timeout=READER_PERIOD_S if self.threaded else 0,
             write_timeout=0.5,
+            # an advisory flock on the tty while it is ours: a second driver (affecta doctor,
+            # another affecta run) is refused instead of handshaking the robot away from this
+            # one. (The stop guard and stop-base open it without: they must always get in.)
+            exclusive=True,
         )
         if self.brc_wake:
             port.rts = False
-        port.open()
+        try:
+            port.open()
+        except serial.SerialException as exc:
+            if "exclusively lock" in str(exc):
+                raise PortBusy(self.url) from exc
+            raise
         return port
 
     def _close_port(self) -> None:
