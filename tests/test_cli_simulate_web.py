@@ -183,3 +183,16 @@ def test_a_seeded_simulation_replays_exactly(tmp_path, capsys):
 
     first, second = run("a"), run("b")
     assert first and first == second
+
+
+def test_the_printed_pages_put_the_lan_addresses_first_and_the_token_in_the_face_link():
+    from app.commands._web import web_pages_text
+
+    text = web_pages_text(["http://127.0.0.1:8765", "http://192.0.2.2:8765"], "834408")
+    lines = text.splitlines()
+    assert lines[0] == "web pages:"
+    assert lines[1].split()[0] == "http://192.0.2.2:8765/face?token=834408"  # a phone's link
+    assert "http://127.0.0.1:8765/face?token=834408" in lines[2]
+    assert "http://192.0.2.2:8765/vote" in lines[1] and "pairing token 834408" in lines[3]
+    plain = web_pages_text(["http://127.0.0.1:8765"], None)
+    assert "?token" not in plain and "pairing" not in plain

@@ -44,7 +44,17 @@ def start_web(config: Config, rt: Runtime, state: Path, *, fallback_port: bool) 
         log.warning("web: port %d is busy; serving on a free port instead", config.web.port)
         web = server(dataclasses.replace(config.web, port=0))
         urls = web.start()
-    pages = ", ".join(f"{u}/face {u}/vote {u}/dashboard" for u in urls[:1])
-    token = f"; pairing token {web.token}" if web.token else ""
-    print(f"web pages: {pages}{token}", file=sys.stderr)
+    print(web_pages_text(urls, web.token), file=sys.stderr)
     return web
+
+
+def web_pages_text(urls: list[str], token: str | None) -> str:
+    """Where the pages are, every address the server answers on, the LAN ones first (a phone
+    cannot open 127.0.0.1); the face link carries the pairing token, as docs/web.md says."""
+    local = ("http://127.0.0.1:", "http://localhost:", "http://[::1]:")
+    ordered = sorted(urls, key=lambda u: u.startswith(local))  # (a stable sort: LAN first)
+    face = f"?token={token}" if token else ""
+    lines = ["web pages:", *(f"  {u}/face{face}  {u}/vote  {u}/dashboard" for u in ordered)]
+    if token:
+        lines.append(f"  pairing token {token} (the vote page asks for it)")
+    return "\n".join(lines)
