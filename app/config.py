@@ -667,11 +667,14 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 
 
 def to_toml(data: Mapping[str, Any], _prefix: str = "") -> str:
-    """Render plain config data as TOML (None values are omitted: TOML has no null)."""
+    """Render plain config data as TOML. TOML has no null, so a setting left unset (None)
+    is a comment, ``# key = (not set)``: every setting shows, and the text loads back as
+    the same config."""
     scalars: list[str] = []
     tables: list[str] = []
     for key, value in data.items():
         if value is None:
+            scalars.append(f"# {key} = (not set)")
             continue
         if isinstance(value, dict):
             name = f"{_prefix}.{key}" if _prefix else key

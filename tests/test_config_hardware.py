@@ -186,3 +186,37 @@ def test_config_as_data_round_trips_with_unset_values() -> None:
     assert config_to_dict(again) == data
     with pytest.raises(ConfigError, match=r"map\.rows"):
         config_from_dict({"map": {"rows": None}})  # None is no value for a required number
+
+
+def test_config_show_lists_every_setting_even_those_left_unset(capsys) -> None:
+    """``affecta config show`` is how a user learns what can be set: an unset key (no value
+    in TOML) is shown as a comment, and the text still loads back as the same config."""
+    import dataclasses
+
+    from app.cli import main
+
+    assert main(["config", "show"]) == 0
+    text = capsys.readouterr().out
+    for key in ("seed", "enabled", "require_token", "token", "behaviors_file", "state_dir"):
+        assert f"# {key} = (not set)" in text
+
+    def keys(cls: type, prefix: str) -> list[str]:
+        """Every setting's dotted name (the per-attribute tables are the plugins')."""
+        out = []
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("internal") or f.name == "attributes":
+                continue
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+            if dataclasses.is_dataclass(default):
+                out += keys(type(default), f"{prefix}{f.name}.")
+            else:
+                out.append(f"{prefix}{f.name}")
+        return out
+
+    table, shown = "", set()
+    for line in text.splitlines():
+        if line.startswith("["):
+            table = line.strip("[]") + "."
+        elif " = " in line:
+            shown.add(table + line.lstrip("# ").split(" = ")[0])
+    assert set(keys(Config, "")) <= shown
