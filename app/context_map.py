@@ -306,9 +306,13 @@ class ContextMap:
     # ---------------------------------------------------------------- the rules
 
     def distances(self, x: ArrayLike) -> FloatArray:
-        """Weighted squared distance from ``x`` to every node, shape ``(rows, cols)``."""
+        """Weighted squared distance from ``x`` to every node, shape ``(rows, cols)`` (a new
+        array: the caller may keep it)."""
         v, present = self._check_input(x)
-        return self._distances(v, present)
+        # the scratch buffers now hold x's differences, not those of the input last located,
+        # so an update() of that input must compute its own again
+        self._memo = None
+        return np.array(self._distances(v, present))
 
     def _distances(self, v: FloatArray, present: NDArray[np.bool_] | None) -> FloatArray:
         if present is None:

@@ -156,6 +156,23 @@ def test_update_after_locate_on_the_same_input_matches_a_fresh_update():
     assert a == b
 
 
+def test_looking_at_other_inputs_between_locate_and_update_changes_nothing():
+    """A notebook's locate(x), then distances() or a quality figure for other inputs, then
+    update(x): the update is x's own, as on a map that never looked elsewhere."""
+    looked = ContextMap(6, 6, 3, seed=9)
+    fresh = ContextMap(6, 6, 3, seed=9)
+    rng = np.random.default_rng(5)
+    others = rng.random((8, 3))
+    for x in rng.random((20, 3)):
+        looked.locate(x)
+        kept = looked.distances(others[0])
+        looked.distances(others[1])
+        looked.quantization_error(others)
+        assert np.array_equal(kept, fresh.distances(others[0]))  # a result the caller keeps
+        assert looked.update(x) == fresh.update(x)
+    assert looked == fresh
+
+
 def test_initial_vectors_are_uniform_in_unit_interval_and_seeded():
     a = ContextMap(10, 10, 3, seed=42)
     b = ContextMap(10, 10, 3, seed=42)
