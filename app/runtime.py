@@ -114,6 +114,12 @@ class Counts:
     rounds: int = 0
 
 
+#: Mixed into ``[runtime] seed`` for the tree's own generator (pair choices, turn angles), so
+#: it never draws the numbers the map's initial vectors or the simulated people draw: one
+#: ``--seed`` seeds them all with the same number.
+TREE_STREAM = 0x7E5EED
+
+
 @dataclass(frozen=True)
 class Transition:
     """One behaviour's status change, as the transition log records it."""
@@ -321,7 +327,8 @@ class Runtime:
         attributes = plugins.enabled
         factory = new_map_factory(config, plugins)
         strategy = make_strategy(config.learning)  # (before the store: a refusal writes nothing)
-        rng = np.random.default_rng(config.runtime.seed)
+        seed = config.runtime.seed
+        rng = np.random.default_rng(None if seed is None else [seed, TREE_STREAM])
         if clock is None:
             clock = VirtualClock() if simulated else MonotonicClock()
         state = Path(state_dir)

@@ -199,3 +199,39 @@ def test_a_seed_replays_the_whole_experiment(tmp_path):
     ):
         assert [m.raw for m in sa.measurements()] == [m.raw for m in sb.measurements()]
         assert [i.shown for i in sa.interactions()] == [i.shown for i in sb.interactions()]
+
+
+def test_each_session_makes_its_own_random_choices(tmp_path):
+    """Every session opens its own runtime; given the experiment's one seed, each room's
+    training opened with the same pair (the tree's generator restarted from it). Over a few
+    seeds, the two rooms' first pairs must not all be the same."""
+    same = []
+    for seed in (1, 2, 3):
+        run = run_protocol(seed, "paper", state_dir=tmp_path / f"s{seed}", protocol=REDUCED)
+        with Store.open(store_path(run.state_dir), create=False, readonly=True) as store:
+            pairs = {
+                room: store.interactions(room=room)[0].shown
+                for room in (REDUCED.large_room, REDUCED.small_room)
+            }
+        same.append(pairs[REDUCED.large_room] == pairs[REDUCED.small_room])
+    assert not all(same)
+
+
+def test_the_trees_randomness_is_not_the_maps_nor_the_peoples(tmp_path):
+    """One --seed seeds the map's initial vectors, the people and the tree: each must draw
+    its own numbers, not the same stream."""
+    from tree_fixtures import open_runtime, quick_config
+
+    from app.runtime import TREE_STREAM
+
+    seed = 12
+    tree = np.random.default_rng([seed, TREE_STREAM]).random(8)
+    assert not np.allclose(tree, np.random.default_rng(seed).random(8))
+
+    rt = open_runtime(tmp_path, "explore", people=0, config=quick_config(seed))
+    try:
+        drawn = rt.services.rng.random(8)
+    finally:
+        rt.close()
+    assert np.allclose(drawn, tree)  # the runtime's generator is that separate stream
+    assert not np.allclose(drawn, np.random.default_rng(seed).random(8))

@@ -346,7 +346,12 @@ class _Runner:
             seed=seed,
         )
         t0 = time.perf_counter()
-        rt = Runtime.open(self.config, mode, state_dir=self.state_dir, world=world)
+        # the tree's choices get the session's own seed too: with the experiment's one, every
+        # session (each room) would replay the same pairs in the same order
+        config = dataclasses.replace(
+            self.config, runtime=dataclasses.replace(self.config.runtime, seed=seed)
+        )
+        rt = Runtime.open(config, mode, state_dir=self.state_dir, world=world)
         try:
             _seed_samplers(rt, seed)
             start = rt.counts
