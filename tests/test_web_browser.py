@@ -300,6 +300,59 @@ def test_without_the_token_a_vote_is_refused_until_the_code_is_entered(driver, t
         robot.close()
 
 
+def test_the_thank_you_stays_after_the_robot_closes_the_question(driver, robot):
+    """The tree closes a question on the tick after its answer (about 0.1 s): the person
+    must still see that the vote counted."""
+    question = robot.votebox.open(
+        (2, 2), 1, 3, labels=("calm", "lively"), now=robot.clock.now(), timeout_s=30
+    )
+    driver.get(robot.server.url + "/face")
+    live(driver)
+    wait_for("the buttons", lambda: visible(driver, "vote-first"))
+    driver.find_element("id", "vote-first").click()
+    wait_for("the vote", lambda: robot.votebox.answer_for(question.id) is not None)
+    robot.votebox.close(question.id)  # what Ask-for-vote does on its next tick
+    wait_for("the panel to go", lambda: not visible(driver, "vote-panel"))
+    wait_for("the thank-you", lambda: "Thank you" in text(driver, "vote-message"))
+    assert visible(driver, "vote-message")
+    js(driver, "return new Promise(r => setTimeout(r, 1500))")  # a moment later: still there
+    assert visible(driver, "vote-message") and "the first" in text(driver, "vote-message")
+    robot.votebox.open((2, 2), 0, 2, labels=("a", "b"), now=robot.clock.now(), timeout_s=30)
+    wait_for("the next question to clear it", lambda: not visible(driver, "vote-message"))
+
+
+def test_the_token_in_the_printed_link_is_taken_once_and_a_new_code_replaces_it(driver, tmp_path):
+    """The face opened from the printed ?token= link of an earlier run (the robot restarted
+    with a new code) must vote with the code the robot has now, and a phone's link works."""
+    robot = Robot(tmp_path, require_token=True, token="314159")
+    try:
+        question = robot.votebox.open(
+            (0, 0), 0, 1, labels=("a", "b"), now=robot.clock.now(), timeout_s=60
+        )
+        driver.get(robot.server.url + "/face?token=271828")  # the old run's link
+        live(driver)
+        assert "token=" not in driver.current_url  # taken, and out of the address
+        wait_for("the buttons", lambda: visible(driver, "vote-first"))
+        driver.find_element("id", "vote-first").click()
+        wait_for("the vote", lambda: robot.votebox.answer_for(question.id) is not None)
+        assert robot.votebox.answer_for(question.id).source == "web"
+
+        js(driver, "sessionStorage.clear()")
+        second = robot.votebox.open(
+            (0, 1), 2, 3, labels=("c", "d"), now=robot.clock.now(), timeout_s=60
+        )
+        driver.get(robot.server.url + "/vote?token=314159")  # a phone with this run's link
+        live(driver)
+        assert "token=" not in driver.current_url
+        wait_for("the buttons", lambda: visible(driver, "vote-second"))
+        driver.find_element("id", "vote-second").click()
+        wait_for("the vote", lambda: robot.votebox.answer_for(second.id) is not None)
+        assert robot.votebox.answer_for(second.id).choice == "second"
+    finally:
+        js(driver, "sessionStorage.clear()")
+        robot.close()
+
+
 # ---- the dashboard ---------------------------------------------------------------------------
 
 

@@ -77,8 +77,11 @@ def votebox() -> VoteBox:
 
 def make_server(hub: EventHub, votebox: VoteBox | None, clock: VirtualClock, **kw: Any) -> Any:
     store_path = kw.pop("store_path", None)
+    gate_clock = kw.pop("gate_clock", None)
     config = WebConfig(port=0, **kw)
-    return WebServer(hub, votebox, config=config, store_path=store_path, clock=clock)
+    return WebServer(
+        hub, votebox, config=config, store_path=store_path, clock=clock, gate_clock=gate_clock
+    )
 
 
 @pytest.fixture()
@@ -289,8 +292,15 @@ def test_the_pairing_code_is_only_handed_to_this_machine(hub, votebox, clock):
 
 
 def test_guessing_the_token_is_limited_per_client(hub, votebox, clock):
+    real = VirtualClock()  # stands for real time, which the limit counts in
     with make_server(
-        hub, votebox, clock, require_token=True, token="424242", token_attempts_per_min=3
+        hub,
+        votebox,
+        clock,
+        require_token=True,
+        token="424242",
+        token_attempts_per_min=3,
+        gate_clock=real,
     ) as server:
         client = Client(server)
         question = ask(votebox, clock, timeout_s=500)
@@ -304,9 +314,24 @@ def test_guessing_the_token_is_limited_per_client(hub, votebox, clock):
         )
         assert status == 429 and "too many wrong" in data["error"]
         assert votebox.answer_for(question.id) is None
-        clock.advance(61)
+        clock.advance(120)  # a simulation's minutes pass in a moment: no release
+        status, _ = client.vote({"question_id": question.id, "choice": "first", "token": "424242"})
+        assert status == 429
+        real.advance(61)  # a real minute does
         status, _ = client.vote({"question_id": question.id, "choice": "first", "token": "424242"})
         assert status == 200
+
+
+def test_a_small_body_of_deeply_nested_brackets_is_a_400_not_a_dropped_request(
+    server, votebox, clock
+):
+    question = ask(votebox, clock)
+    body = b"[" * 1000 + b"]" * 1000
+    got, _, data = Client(server).request(
+        "POST", "/api/vote", body, {"Content-Type": "application/json"}
+    )
+    assert got == 400 and "not valid JSON" in data["error"]
+    assert votebox.answer_for(question.id) is None
 
 
 # ---- the store-backed API --------------------------------------------------------------------
@@ -508,3 +533,21 @@ def test_web_face_publishes_each_change_and_refuses_bad_ones(hub, clock):
     with pytest.raises(ValueError, match=r"0\.\.3"):
         face.show("happy", 4)
     assert hub.latest("face")["face"].data["expression"] == "thinking"
+
+
+@pytest.mark.parametrize(
+    ("client", "local"),
+    [
+        ("127.0.0.1", True),
+        ("::1", True),
+        ("::ffff:127.0.0.1", True),  # the robot's screen, as a dual-stack ("::") socket sees it
+        ("::ffff:192.0.2.7", False),
+        ("192.0.2.7", False),
+        ("localhost", True),
+        ("robot.local", False),
+    ],
+)
+def test_this_machine_is_recognised_however_the_socket_writes_its_address(client, local):
+    from app.config import is_loopback_host
+
+    assert is_loopback_host(client) is local

@@ -29,7 +29,7 @@ from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 from app import __version__
-from app.clock import Clock
+from app.clock import Clock, MonotonicClock
 from app.config import WebConfig, is_loopback_host
 from app.events import Event, EventHub, Subscription
 from app.votes import CHOICES, VoteBox, VoteRefused
@@ -123,6 +123,7 @@ class WebServer:
         config: WebConfig,
         store_path: Path | None = None,
         clock: Clock,
+        gate_clock: Clock | None = None,
     ) -> None:
         self.hub = hub
         self.votebox = votebox
@@ -130,7 +131,13 @@ class WebServer:
         self.clock = clock
         self.reader = StoreReader(None if store_path is None else Path(store_path))
         token = (config.token or new_pairing_token()) if config.token_required else None
-        self.gate = TokenGate(token, clock=clock, attempts_per_min=config.token_attempts_per_min)
+        # the wrong-token limit is per real minute (``gate_clock``, for tests): a simulation's
+        # clock runs hundreds of times faster, which would let a guesser try thousands a minute
+        self.gate = TokenGate(
+            token,
+            clock=gate_clock if gate_clock is not None else MonotonicClock(),
+            attempts_per_min=config.token_attempts_per_min,
+        )
         self.static = _load_static()
         self.loopback = is_loopback_host(config.host)
         self._httpd: _HTTPServer | None = None
@@ -592,7 +599,8 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         raw = self.rfile.read(length)
         try:
             body = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+            # (RecursionError: a small body of thousands of nested brackets)
             raise HttpError(400, "the body is not valid JSON") from None
         if not isinstance(body, dict):
             raise HttpError(400, "a vote is a JSON object {question_id, choice}")

@@ -32,18 +32,29 @@ const Affecta = (() => {
     return { ok: response.ok, status: response.status, body };
   }
 
-  // The pairing token: from ?token= in the address (the robot prints that link), else what
-  // the person typed in earlier in this tab.
+  // The pairing token. ?token= in the address (the robot prints that link) is taken once and
+  // removed from the address; from then on the token is what this tab holds, which the code
+  // form and the robot's own screen (a new code after a restart) may replace. Reading the
+  // address on every vote would pin the tab to the first code for good.
+  let heldToken = "";
+  (function adoptTokenFromAddress() {
+    const params = new URLSearchParams(window.location.search);
+    const fromUrl = params.get("token");
+    if (!fromUrl) return;
+    setToken(fromUrl);
+    params.delete("token");
+    const rest = params.toString();
+    try {
+      history.replaceState(null, "", window.location.pathname + (rest ? "?" + rest : "") + window.location.hash);
+    } catch (_) { /* an old browser keeps the address as it is */ }
+  })();
+
   function token() {
-    const fromUrl = new URLSearchParams(window.location.search).get("token");
-    if (fromUrl) {
-      try { sessionStorage.setItem("affecta-token", fromUrl); } catch (_) { /* private mode */ }
-      return fromUrl;
-    }
-    try { return sessionStorage.getItem("affecta-token") || ""; } catch (_) { return ""; }
+    try { return sessionStorage.getItem("affecta-token") || heldToken; } catch (_) { return heldToken; }
   }
 
   function setToken(value) {
+    heldToken = value;
     try { sessionStorage.setItem("affecta-token", value); } catch (_) { /* private mode */ }
   }
 

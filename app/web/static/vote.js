@@ -27,7 +27,8 @@ const VotePanel = (() => {
     el("vote-first").hidden = !open;
     el("vote-second").hidden = !open;
     if (!open) {
-      if (lastMessageFor !== null && lastMessageFor !== question.id) say("", "");
+      // the robot closes a question on the tick after its answer: the person's "Thank you"
+      // (or why it did not count) stays until the next question opens
       return;
     }
     const labels = Array.isArray(question.labels) ? question.labels : ["", ""];
@@ -58,7 +59,17 @@ const VotePanel = (() => {
     } else {
       const reason = result.body && typeof result.body.error === "string" ? result.body.error : `refused (${result.status})`;
       say(`Not counted: ${reason}`, "refused");
-      if (result.status === 401 || result.status === 403) el("token-form").hidden = !tokenRequired;
+      if (result.status === 401 || result.status === 403) {
+        el("token-form").hidden = !tokenRequired;
+        // on the robot's own screen a restarted robot has a new code: take it, tap again
+        const fresh = await Affecta.getJSON("/api/state");
+        const code = fresh.body && fresh.body.pairing_code;
+        if (typeof code === "string" && code !== Affecta.token()) {
+          Affecta.setToken(code);
+          Affecta.setText("pairing-code", `pairing code ${code}`);
+          say("The robot has a new pairing code; tap again.", "refused");
+        }
+      }
     }
   }
 
