@@ -160,3 +160,25 @@ def test_a_cached_run_file_that_cannot_be_counted_is_run_again(tmp_path, damage)
         assert again[key] == first[key]
     assert json.loads(path.read_text())["seed"] == 1
     aggregate({"paper": [again]})  # and it can be counted
+
+
+def test_the_room_difference_is_counted_from_the_training_counts_of_any_run_file():
+    """Run files written before the room test was reported have the training counts it
+    needs: the aggregate counts them all the same."""
+    from app.experiment.summary import room_difference
+
+    differ = _summary(1, True, True, True, 0.1)
+    differ["training"] = {
+        "large": {"room": "6x5", "wins": [2, 3, 25, 6], "votes_per_behavior": [18, 17, 30, 19]},
+        "small": {"room": "2x3", "wins": [3, 27, 2, 4], "votes_per_behavior": [17, 31, 18, 18]},
+    }
+    same = _summary(2, True, True, True, 0.1)
+    same["training"] = {
+        "large": {"room": "6x5", "wins": [9, 9, 9, 9], "votes_per_behavior": [18, 18, 18, 18]},
+        "small": {"room": "2x3", "wins": [9, 9, 9, 9], "votes_per_behavior": [18, 18, 18, 18]},
+    }
+    assert room_difference(differ["training"])["significant"]
+    assert not room_difference(same["training"])["significant"]
+    f = aggregate({"s": [differ, same]})["s"]["findings"]["rooms_differ"]
+    assert (f["count"], f["rate"]) == (1, 0.5)
+    assert f["ci95"] == pytest.approx(list(wilson_interval(1, 2)))

@@ -129,3 +129,31 @@ def test_known_statistics_of_the_paper():
     # the paper's validation: 58 of 90; exact one-sided 0.004023 (printed .004204 = normal)
     assert binomial_test(58, 90) == pytest.approx(0.004023, abs=5e-7)
     assert np.isclose(binomial_test(45, 90), 0.5 + 0.5 * 0.0839, atol=1e-3)
+
+
+def test_the_room_difference_is_the_winners_chi_square_of_the_stores_counts(run_and_summary):
+    """The paper's third result: the two rooms' votes differ. Recounted here from the store's
+    interactions, with the Pearson statistic worked out by hand."""
+    from app.stats import chi2_sf
+
+    run, s, out = run_and_summary
+    test = s["room_difference"]
+    rows = []
+    with Store.open(store_path(run.state_dir), create=False, readonly=True) as store:
+        for room in ("6x5", "2x3"):
+            winners = [i.winner for i in store.interactions(room=room) if i.winner is not None]
+            rows.append([winners.count(b) for b in range(4)])
+    table = np.array(rows, dtype=float)
+    table = table[:, table.sum(axis=0) > 0]
+    expected = table.sum(axis=1, keepdims=True) * table.sum(axis=0) / table.sum()
+    pearson = float(((table - expected) ** 2 / expected).sum())
+    assert test["statistic"] == pytest.approx(pearson)
+    assert test["dof"] == table.shape[1] - 1
+    if test["method"] == "chi2":
+        assert test["p_value"] == pytest.approx(chi2_sf(pearson, table.shape[1] - 1))
+    assert 0 < test["p_value"] <= 1
+    assert s["findings"]["rooms_differ"] is (test["p_value"] < 0.05)
+    assert s["findings"]["all"] == all(
+        s["findings"][k] for k in ("large_best_is_2", "small_best_is_1", "validation_significant")
+    )  # "all three" stays the issue's three
+    assert "The rooms' votes" in (out / "report.md").read_text()

@@ -28,6 +28,7 @@ from typing import Any
 from app.config import Config, config_to_dict
 from app.experiment.outdir import output_dir
 from app.experiment.protocol import Protocol
+from app.experiment.summary import room_difference
 from app.stats import mean_ci, wilson_interval
 
 log = logging.getLogger(__name__)
@@ -38,6 +39,16 @@ FINDINGS: tuple[tuple[str, str], ...] = (
     ("small_best_is_1", "best in 2x3 is 1"),
     ("validation_significant", "validation p < .05"),
     ("all", "all three"),
+)
+#: Findings reported beside those, not part of "all three": (key, label, function of one
+#: run's summary). Derived from the training counts, so run files from before they were
+#: reported count too.
+MORE_FINDINGS: tuple[tuple[str, str, Callable[[dict[str, Any]], bool]], ...] = (
+    (
+        "rooms_differ",
+        "the rooms' votes differ (p < .05)",
+        lambda s: bool((room_difference(s.get("training", {})) or {}).get("significant", False)),
+    ),
 )
 #: Means reported per strategy: (key, label, function of one run's summary).
 MEANS: tuple[tuple[str, str, Callable[[dict[str, Any]], float | None]], ...] = (
@@ -248,6 +259,10 @@ def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
             k = sum(1 for s in summaries if s["findings"][key])
             lo, hi = wilson_interval(k, n)
             findings[key] = {"label": label, "count": k, "rate": k / n, "ci95": [lo, hi]}
+        for key, label, holds in MORE_FINDINGS:
+            k = sum(1 for s in summaries if holds(s))
+            lo, hi = wilson_interval(k, n)
+            findings[key] = {"label": label, "count": k, "rate": k / n, "ci95": [lo, hi]}
         entry["findings"] = findings
         means = {}
         for key, label, get in MEANS:
@@ -268,4 +283,4 @@ def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     return out
 
 
-__all__ = ["FINDINGS", "MEANS", "aggregate", "one_run", "run_file", "run_repeats"]
+__all__ = ["FINDINGS", "MEANS", "MORE_FINDINGS", "aggregate", "one_run", "run_file", "run_repeats"]

@@ -25,7 +25,7 @@ from app.context_map import ContextMap
 from app.experiment import figures
 from app.experiment.outdir import output_dir
 from app.experiment.protocol import ProtocolRun
-from app.experiment.repeats import FINDINGS, MEANS
+from app.experiment.repeats import FINDINGS, MEANS, MORE_FINDINGS
 from app.experiment.summary import (
     PAPER,
     RoomStats,
@@ -133,6 +133,17 @@ def _figure_section(written: Mapping[str, str], *, grid: tuple[int, int], paper:
     for key, name in written.items():
         lines += [f"![{captions[key]}]({name})", "", f"*{captions[key]}*", ""]
     return lines
+
+
+def _room_difference_line(test: Mapping[str, Any] | None) -> str:
+    if test is None:
+        return "The two rooms' votes could not be compared (a room without a winner)."
+    verdict = "differ" if test["significant"] else "do not differ significantly"
+    return (
+        f"The rooms' votes {verdict} (the paper: a significant difference, p < .05): "
+        f"{test['test']}, {test['method']} statistic {test['statistic']:.2f} on {test['dof']} "
+        f"degrees of freedom, p = {_p(test['p_value'])}."
+    )
 
 
 def _room_table(stats: Sequence[RoomStats], labels: Mapping[int, str]) -> list[str]:
@@ -260,6 +271,8 @@ def run_markdown(
         )
         + ".",
         "",
+        _room_difference_line(summary.get("room_difference")),
+        "",
         f"Mean regret per interaction against the simulated people's true preferences: "
         f"{summary['regret']['weak_mean']:.4f} "
         f"(strong regret {summary['regret']['strong_mean']:.4f}); "
@@ -319,7 +332,7 @@ def repeats_markdown(summary: Mapping[str, Any]) -> str:
         "| finding | " + " | ".join(strategies) + " |",
         "|---|" + "---|" * len(strategies),
     ]
-    for key, label in FINDINGS:
+    for key, label in (*FINDINGS, *((k, lbl) for k, lbl, _ in MORE_FINDINGS)):
         cells = []
         for s in strategies:
             f = agg[s]["findings"][key]

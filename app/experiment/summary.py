@@ -26,17 +26,18 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from app.context_map import ContextMap
-from app.experiment.protocol import ProtocolRun
+from app.experiment.protocol import ALPHA, ProtocolRun
 from app.run_summary import best_per_room
 from app.sim.people import PreferenceModel
 from app.sim.room import room_from_label
-from app.stats import wilson_interval
+from app.stats import vote_distribution_test, wilson_interval
 from app.store import Interaction, Store
 
 #: The paper's reported numbers (Results), for the report's comparison.
@@ -206,6 +207,30 @@ def finite_or_none(x: float | None) -> float | None:
 # One run of the protocol
 
 
+def room_difference(training: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The paper's "significant (p < .05) difference in the distribution of votes for the
+    two physical contexts", from a summary's ``training`` section: the distribution of
+    winners per behaviour in the large room against the small one
+    (:func:`app.stats.vote_distribution_test`, chi-square, or its permutation version when
+    expected counts are small). None when a room has no winner to compare.
+    """
+    try:
+        large, small = training["large"], training["small"]
+        result = vote_distribution_test(
+            large["wins"], large["votes_per_behavior"], small["wins"], small["votes_per_behavior"]
+        )
+    except (ValueError, KeyError, TypeError):  # (no winner in a room; a file without counts)
+        return None
+    return {
+        "test": f"{result.kind} per behaviour, {large['room']} against {small['room']}",
+        "statistic": result.statistic,
+        "dof": result.dof,
+        "p_value": result.p_value,
+        "method": result.method,
+        "significant": result.p_value < ALPHA,
+    }
+
+
 def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
     """``summary.json`` of one protocol run, every count read back from its store."""
     from app.store import store_path
@@ -232,7 +257,9 @@ def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
         "small_best_is_1": training["small"]["best_behavior"] == PAPER["small"]["best"],
         "validation_significant": v.significant,
     }
-    findings["all"] = all(findings.values())
+    findings["all"] = all(findings.values())  # (the three the issue names)
+    rooms = room_difference(training)
+    findings["rooms_differ"] = rooms is not None and bool(rooms["significant"])
     return {
         "seed": run.seed,
         "strategy": run.strategy,
@@ -267,6 +294,7 @@ def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
             "validation_measurements": by_phase["validate"],
         },
         "regret": interaction_regret(trained, model),
+        "room_difference": rooms,
         "findings": findings,
         "protocol": dataclasses.asdict(p),
         "sessions": [dataclasses.asdict(s) for s in run.sessions],
@@ -281,6 +309,7 @@ __all__ = [
     "experiment_summary",
     "finite_or_none",
     "interaction_regret",
+    "room_difference",
     "room_nodes",
     "room_stats",
     "rooms_in",
