@@ -22,9 +22,10 @@ representation" and "Behaviors in a context"):
   as the paper does.
 * **Votes** spread with the same neighbourhood: for every node ``n`` with
   ``h = 0.5**steps(n, node)`` (and the same radius cut) ``wins[n, winner] += h``,
-  ``votes[n, winner] += h`` and ``votes[n, loser] += h``. The voted node therefore holds the
-  paper's raw ratio (positive votes / votes taken part in) and nearby nodes a distance-weighted
-  share of it.
+  ``votes[n, winner] += h`` and ``votes[n, loser] += h``. A vote therefore adds to the voted
+  node the paper's raw count (one positive vote, one vote taken part in each), and to every
+  other node a share halved with each step; with no radius (the default, as the paper) a node's
+  ratio mixes its own votes with the weighted votes of the whole map, nearest counting most.
 * **Missing attributes**: an input may hold NaN where a sensor could not measure. That
   attribute is left out of the distance and of the update for that input (SOM Toolbox style
   masking); an input with every attribute missing is an error.
