@@ -61,13 +61,16 @@ const VotePanel = (() => {
       say(`Not counted: ${reason}`, "refused");
       if (result.status === 401 || result.status === 403) {
         el("token-form").hidden = !tokenRequired;
-        // on the robot's own screen a restarted robot has a new code: take it, tap again
-        const fresh = await Affecta.getJSON("/api/state");
-        const code = fresh.body && fresh.body.pairing_code;
-        if (typeof code === "string" && code !== Affecta.token()) {
-          Affecta.setToken(code);
-          Affecta.setText("pairing-code", `pairing code ${code}`);
-          say("The robot has a new pairing code; tap again.", "refused");
+        // the robot's own screen (the face) is handed the current code: after a restart it
+        // has a new one, so take it and say so; a phone's /vote page asks the person instead
+        if (document.body.classList.contains("face-page")) {
+          const fresh = await Affecta.getJSON("/api/state");
+          const code = fresh.body && fresh.body.pairing_code;
+          if (typeof code === "string" && code !== Affecta.token()) {
+            Affecta.setToken(code);
+            Affecta.setText("pairing-code", `pairing code ${code}`);
+            say(`Not counted: ${reason}. The robot has a new pairing code: tap again.`, "refused");
+          }
         }
       }
     }
