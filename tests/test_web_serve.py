@@ -30,6 +30,9 @@ def test_serve_shows_a_stored_run_and_takes_no_votes(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # Ctrl-C as a terminal sends it: a test run as a background job (nohup ... &, some CI
+        # runners) has SIGINT ignored, which a child inherits and Python then keeps ignoring
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         lines = [proc.stdout.readline() for _ in range(3)]
