@@ -17,10 +17,13 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.hardware.antenna import MAX_RATE_HZ
 from app.hardware.interfaces import EXPRESSIONS, MAX_INTENSITY
+
+if TYPE_CHECKING:
+    from app.config import Config
 
 #: Move kinds of the shared pattern: sizes in mm (forward/backward) or degrees (turn).
 MOVE_KINDS = ("forward", "backward", "turn")
@@ -106,7 +109,7 @@ class BehaviorTable:
 DEFAULT_FILE = "behaviors.toml"
 
 
-def configured_behavior_table(config: Any) -> BehaviorTable:
+def configured_behavior_table(config: Config) -> BehaviorTable:
     """The table ``[tree] behaviors_file`` names (the built-in one if none).
 
     A relative path is read from the directory of the config file that names it, not from the

@@ -80,10 +80,13 @@ def test_simulate_refuses_them_in_one_line_and_records_no_run(tmp_path, capsys, 
         (["experiment", "--seed", "-3"], "a seed is an integer >= 0"),
     ],
 )
-def test_bad_seeds_and_lengths_on_the_command_line_are_usage_errors(tmp_path, argv, message):
+def test_bad_seeds_and_lengths_on_the_command_line_are_usage_errors(
+    tmp_path, capsys, argv, message
+):
     with pytest.raises(SystemExit) as info:
         main([*argv, "--state" if argv[0] == "simulate" else "--out", str(tmp_path / "x")])
     assert info.value.code == 2
+    assert message in capsys.readouterr().err
 
 
 def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):
