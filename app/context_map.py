@@ -42,6 +42,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from app.learning import BestRule, empirical_best
+
 Node = tuple[int, int]
 FloatArray = NDArray[np.float64]
 
@@ -399,26 +401,25 @@ class ContextMap:
         wins = self._wins[:, r, c]
         return np.where(votes > 0, wins / np.where(votes > 0, votes, 1.0), np.nan)
 
-    def best_behavior(self, node: Sequence[int]) -> int | None:
-        """The behaviour with the highest fitness here, or None when no vote reached the node.
+    def best_behavior(self, node: Sequence[int], rule: BestRule | None = None) -> int | None:
+        """The node's best behaviour by ``rule``, or None when no vote reached the node.
 
-        Ties go to the behaviour with more votes, then to the lowest index.
+        ``rule`` is the learning strategy's :meth:`~app.learning.Strategy.best`, so that what
+        a figure or report names is what the robot performs there; the default is the paper's
+        :func:`~app.learning.empirical_best`: the highest fitness, ties to the behaviour with
+        more votes, then to the lowest index.
         """
         r, c = self.check_node(node)
-        fit = self.fitness((r, c))
-        if np.all(np.isnan(fit)):
-            return None
-        order = np.lexsort(
-            (np.arange(self.n_behaviors), -self._votes[:, r, c], -np.nan_to_num(fit, nan=-1.0))
-        )
-        return int(order[0])
+        name_best = empirical_best if rule is None else rule
+        return name_best(self._wins[:, r, c], self._votes[:, r, c])
 
-    def best_behavior_map(self) -> NDArray[np.int64]:
-        """Best behaviour of every node, -1 where no vote has reached it (Figure 4's data)."""
+    def best_behavior_map(self, rule: BestRule | None = None) -> NDArray[np.int64]:
+        """Best behaviour of every node by ``rule`` (as :meth:`best_behavior`), -1 where no
+        vote has reached it (Figure 4's data)."""
         out = np.full((self.rows, self.cols), -1, dtype=np.int64)
         for r in range(self.rows):
             for c in range(self.cols):
-                best = self.best_behavior((r, c))
+                best = self.best_behavior((r, c), rule)
                 if best is not None:
                     out[r, c] = best
         return out

@@ -142,16 +142,28 @@ def _leaders(fit: FloatArray, among: npt.NDArray[np.bool_]) -> npt.NDArray[np.in
     return np.flatnonzero(candidates & (fit >= top - _TOLERANCE))
 
 
-def empirical_best(wins: npt.ArrayLike, votes: npt.ArrayLike) -> int | None:
-    """The behaviour with the highest fitness among those with votes; ties -> lowest index.
+#: A rule naming a node's best behaviour from its statistics: a :meth:`Strategy.best`, or
+#: :func:`empirical_best`. Everything that names a best behaviour (the robot's validation
+#: performance, ``affecta map``, Figure 4, a report's validation picks) takes one, so that
+#: what a report names is what the robot performs.
+BestRule = Callable[[npt.ArrayLike, npt.ArrayLike], int | None]
 
+
+def empirical_best(wins: npt.ArrayLike, votes: npt.ArrayLike) -> int | None:
+    """The behaviour with the highest fitness among those with votes.
+
+    Ties go to the behaviour that took part in more votes (1/1 and 3/3 both have fitness 1.0;
+    the second is better evidence), then to the lowest index, so a report is deterministic;
+    the paper strategy's *choices* break ties at random instead (see :class:`PaperStrategy`).
     Behaviours with no votes have no fitness and cannot be named best; with no votes at all
-    the answer is None. The lowest-index tie rule keeps this report deterministic; the paper
-    strategy's *choices* break ties at random instead (see :class:`PaperStrategy`).
+    the answer is None. The same rule names a room's best in :mod:`app.run_summary`.
     """
     w, v = check_counts(wins, votes)
     leaders = _leaders(_fitness(w, v), v > 0)
-    return int(leaders[0]) if leaders.size else None
+    if not leaders.size:
+        return None
+    most = float(np.max(v[leaders]))
+    return int(leaders[v[leaders] >= most - _TOLERANCE * max(1.0, most)][0])
 
 
 def _check_behavior(behavior: int, n: int) -> int:
@@ -280,8 +292,8 @@ class PaperStrategy(_PosteriorProbBest):
       always seen first (order effects would bias the votes).
     * **Empirical best** = highest ``wins / votes`` among behaviours with votes. Ties are
       broken uniformly at random when choosing, so no behaviour is favoured by its index
-      before the votes separate them; :meth:`best` reports the lowest index among ties so
-      that a report is deterministic.
+      before the votes separate them; :meth:`best` is :func:`empirical_best` (ties: more
+      votes, then the lowest index) so that a report is deterministic.
     * **Unvoted behaviours** have no fitness: they are never the empirical best nor the
       runner-up (they are reached through exploration and as random verify partners). If no
       behaviour has votes yet, a verify draw has nothing to verify and falls back to explore;

@@ -8,7 +8,9 @@ import numpy as np
 
 from app.cli import main
 from app.clock import VirtualClock
+from app.config import LearningConfig
 from app.context_map import ContextMap
+from app.learning import make_strategy
 from app.memory import Memory
 from app.store import DB_NAME, Store
 
@@ -100,3 +102,29 @@ def test_show_with_a_damaged_store_names_the_file(tmp_path, capsys):
     assert main(["map", "show", "--state", str(state)]) == 2
     err = capsys.readouterr().err
     assert str(state / DB_NAME) in err and "not an SQLite database" in err
+
+
+def test_show_names_the_best_by_the_configured_strategy(tmp_path, capsys):
+    """At a node where 0 won its only duel and 1 won 8 of 10, fitness names 0 (1.0 > 0.8)
+    and Thompson's posterior mean names 1 (9/12 > 2/3): the grid shows what the robot with
+    that config would perform there."""
+    state = tmp_path / "robot"
+    with make_store(state) as memory:
+        memory.record_interaction((1, 1), (0, 3), 0, source="sim", strategy="thompson")
+        for i in range(10):
+            memory.record_interaction(
+                (1, 1), (1, 2), 1 if i < 8 else 2, source="sim", strategy="thompson"
+            )
+        cm = memory.map
+        thompson = make_strategy(LearningConfig(strategy="thompson"))
+        robot_pick = thompson.best(cm.wins[1, 1], cm.votes[1, 1])
+    picks = {}
+    for name in ("thompson", "paper"):
+        config = tmp_path / f"{name}.toml"
+        config.write_text(f'[learning]\nstrategy = "{name}"\n')
+        assert main(["map", "show", "--state", str(state), "--config", str(config)]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert any(line.startswith("best behaviour per node, by the ") for line in lines)
+        picks[name] = grid_after(lines, "best behaviour per node", rows=3)[1][1]
+    assert picks == {"thompson": str(robot_pick), "paper": "0"}
+    assert robot_pick == 1

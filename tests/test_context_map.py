@@ -391,3 +391,18 @@ def test_oracle_against_minisom_with_the_same_rule():
         som.update(x * scale, theirs, t, 300)
         assert ours == tuple(int(v) for v in theirs)
     np.testing.assert_allclose(cm.vectors, som.get_weights() / scale, rtol=1e-9, atol=1e-12)
+
+
+def test_best_behavior_follows_the_rule_it_is_given():
+    """Figure 4 and the reports name a node's best by the strategy the robot performs by."""
+    from app.learning import ThompsonStrategy
+
+    cm = ContextMap(3, 3, 1, seed=0, radius=0)
+    cm.record_vote((1, 1), winner=0, loser=3)
+    for i in range(10):
+        cm.record_vote((1, 1), winner=1 if i < 8 else 2, loser=2 if i < 8 else 1)
+    thompson = ThompsonStrategy()
+    assert cm.best_behavior((1, 1)) == 0  # fitness: 1/1 beats 8/10
+    assert cm.best_behavior((1, 1), thompson.best) == 1  # posterior mean: 9/12 beats 2/3
+    assert cm.best_behavior_map(thompson.best)[1, 1] == 1
+    assert cm.best_behavior((0, 0), thompson.best) is None

@@ -89,6 +89,9 @@ def test_validation_locates_on_the_trained_map_and_asks_90_observers(reduced_run
         votes = cm.votes[r, c]
         fitness = np.where(votes > 0, cm.wins[r, c] / np.maximum(votes, 1e-300), -1.0)
         assert a.pick == int(np.argmax(fitness))  # the paper's strategy: best fitness
+        # the run's figures and reports name each node's best by the same rule
+        assert cm.best_behavior(a.node, reduced_run.best_rule()) == a.pick
+    assert reduced_run.learning.strategy == "paper"
     assert v.picked == pick_of_attempts([a.pick for a in v.attempts])
     assert len(v.observers) == 90
     assert all(o.other != v.picked and 0 <= o.other <= 3 for o in v.observers)

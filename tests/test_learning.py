@@ -388,6 +388,14 @@ def test_fitness_is_wins_over_votes_and_nan_when_unvoted():
     assert empirical_best([3.0, 0.0, 1.5], [4.0, 0.0, 6.0]) == 0
 
 
+def test_empirical_best_breaks_a_fitness_tie_by_more_votes_then_lowest_index():
+    # 1/1 and 3/3 both have fitness 1.0: the one with more evidence is named
+    assert empirical_best([1.0, 3.0, 0.0], [1.0, 3.0, 2.0]) == 1
+    assert empirical_best([2.0, 1.0, 2.0], [2.0, 1.0, 2.0]) == 0
+    # the paper strategy and the context map name the same behaviour
+    assert PaperStrategy().best([1.0, 3.0, 0.0], [1.0, 3.0, 2.0]) == 1
+
+
 @pytest.mark.parametrize("name", ["thompson", "paper", "uniform"])
 def test_make_strategy_builds_the_named_strategy(name):
     strategy = make_strategy(LearningConfig(strategy=name))

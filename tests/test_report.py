@@ -95,3 +95,23 @@ def test_captions_describe_the_stores_own_map_and_draw_no_paper_markers(tmp_path
     text = (out / "report.md").read_text()
     assert "the trained 4x6 context map" in text and "10x10" not in text
     assert "diamonds" not in text  # a robot's store report has no paper values to mark
+
+
+def test_the_picks_are_named_by_the_configured_strategy(state, tmp_path):
+    from app.config import load_config
+    from app.experiment.summary import room_nodes
+    from app.learning import make_strategy
+
+    out = tmp_path / "report"
+    config = tmp_path / "affecta.toml"
+    config.write_text('[learning]\nstrategy = "thompson"\n')
+    argv = ["report", "--state", str(state), "--out", str(out), "--config", str(config)]
+    assert main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["picks_by"] == "thompson"
+    rule = make_strategy(load_config(config).learning).best
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        cm = store.latest_map()
+        nodes = room_nodes(store, cm, validation=True)["4x4"]
+    expected = [rule(cm.wins[r, c], cm.votes[r, c]) for r, c in nodes.elements()]
+    assert s["validation"]["4x4"]["attempt_picks"] == expected

@@ -14,6 +14,7 @@ from app.cli import UserError, add_config_option, add_state_option
 from app.commands._common import config_from_args
 from app.commands._map_extend import register_extend
 from app.context_map import ContextMap
+from app.learning import Strategy, make_strategy
 from app.store import Store, StoreError, Totals, resolve_state_dir, store_path
 
 
@@ -46,20 +47,29 @@ def _show(args: argparse.Namespace) -> int:
             totals = store.totals()
     except StoreError as exc:
         raise UserError(str(exc)) from None
-    print(render_map(cm, totals, source=str(path)), end="")
+    strategy = make_strategy(config.learning)
+    print(render_map(cm, totals, source=str(path), strategy=strategy), end="")
     return 0
 
 
-def render_map(cm: ContextMap, totals: Totals, *, source: str) -> str:
-    """The whole text view of a map and its store's totals."""
+def render_map(
+    cm: ContextMap, totals: Totals, *, source: str, strategy: Strategy | None = None
+) -> str:
+    """The whole text view of a map and its store's totals.
+
+    A node's best behaviour is named by ``strategy`` (the configured one: what the robot
+    would perform there), or by the paper's fitness rule without one.
+    """
+    rule = None if strategy is None else strategy.best
+    by = "fitness" if strategy is None else f"the {strategy.name} strategy"
     lines = [
         f"context map {cm.rows}x{cm.cols} from {source}",
         f"attributes: {', '.join(cm.attributes)}; behaviours 0..{cm.n_behaviors - 1}",
         "",
-        "best behaviour per node ('.' = no vote has reached it)",
+        f"best behaviour per node, by {by} ('.' = no vote has reached it)",
     ]
     best = [
-        ["." if (b := cm.best_behavior((r, c))) is None else str(b) for c in range(cm.cols)]
+        ["." if (b := cm.best_behavior((r, c), rule)) is None else str(b) for c in range(cm.cols)]
         for r in range(cm.rows)
     ]
     lines += _grid(best)

@@ -28,6 +28,7 @@ from matplotlib.patches import Patch, Rectangle
 
 from app.context_map import ContextMap
 from app.experiment.summary import RoomStats
+from app.learning import BestRule
 
 #: Outline colours of rooms, in order (the paper's Figure 3: blue = 6x5, red = 2x3).
 ROOM_COLOURS: tuple[str, ...] = ("#1f5fbf", "#d62728", "#2ca02c", "#9467bd", "#8c564b")
@@ -268,9 +269,11 @@ def behavior_map_figure(
     validation: Mapping[str, Counter] | None = None,
     labels: Mapping[int, str] | None = None,
     title: str = "Best behaviour of every context (node)",
+    best_rule: BestRule | None = None,
 ) -> Figure:
-    """Figure 4: each node coloured by its best behaviour (grey: no vote reached it)."""
-    best = cm.best_behavior_map()
+    """Figure 4: each node coloured by its best behaviour by ``best_rule`` (the strategy's
+    own; see :meth:`ContextMap.best_behavior`), grey where no vote reached it."""
+    best = cm.best_behavior_map(best_rule)
     n = cm.n_behaviors
     colours = [NO_VOTES_COLOUR, *BEHAVIOR_COLOURS[:n]]
     cmap = ListedColormap(colours)

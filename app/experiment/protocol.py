@@ -40,7 +40,8 @@ from typing import Any
 import numpy as np
 import py_trees
 
-from app.config import AttributeConfig, Config
+from app.config import AttributeConfig, Config, LearningConfig
+from app.learning import BestRule, make_strategy
 from app.sim.people import PreferenceModel, SimPerson
 from app.sim.room import room_from_label
 from app.stats import binomial_test, binomial_test_normal
@@ -255,10 +256,17 @@ class ProtocolRun:
     validation: Validation
     model: PreferenceModel = field(default_factory=PreferenceModel)
     wall_s: float = 0.0
+    #: The learning config the run trained with (its strategy and prior): what names a
+    #: node's best behaviour in the run's figures, as it did for the robot.
+    learning: LearningConfig = field(default_factory=LearningConfig)
 
     @property
     def sim_s(self) -> float:
         return sum(s.sim_s for s in self.sessions)
+
+    def best_rule(self) -> BestRule:
+        """The rule the robot named a node's best behaviour by in this run."""
+        return make_strategy(self.learning).best
 
 
 # --------------------------------------------------------------------------------------------
@@ -539,6 +547,7 @@ def run_protocol(
         validation=validation,
         model=model,
         wall_s=time.perf_counter() - t0,
+        learning=config.learning,
     )
 
 

@@ -34,6 +34,7 @@ from app.experiment.summary import (
     room_stats,
     rooms_in,
 )
+from app.learning import BestRule, Strategy
 from app.stats import binomial_test, binomial_test_normal
 from app.store import Store, store_path
 
@@ -77,8 +78,13 @@ def write_figures(
     training_rooms: Sequence[str] | None = None,
     paper: Mapping[str, Mapping[int, float]] | None = None,
     labels: Mapping[int, str] | None = None,
+    best_rule: BestRule | None = None,
 ) -> dict[str, str]:
-    """The three PNGs of ``store`` in ``out``; their file names by figure."""
+    """The three PNGs of ``store`` in ``out``; their file names by figure.
+
+    ``best_rule`` names each node's best behaviour in Figure 4: the strategy's own, so the
+    figure shows what the robot performs (default: :func:`app.learning.empirical_best`).
+    """
     cm: ContextMap = store.latest_map()
     regions = room_nodes(store, cm)
     if training_rooms is not None:
@@ -98,7 +104,9 @@ def write_figures(
         fig = figures.fitness_figure(stats, paper=paper, labels=labels)
         figures.save(fig, out / FITNESS_FILE)
         written["fitness"] = FITNESS_FILE
-    fig = figures.behavior_map_figure(cm, regions, validation=validation, labels=labels)
+    fig = figures.behavior_map_figure(
+        cm, regions, validation=validation, labels=labels, best_rule=best_rule
+    )
     figures.save(fig, out / BEHAVIOR_MAP_FILE)
     written["behavior_map"] = BEHAVIOR_MAP_FILE
     return written
@@ -116,10 +124,14 @@ def paper_markers() -> dict[str, dict[int, float]]:
     return out
 
 
-def _figure_section(written: Mapping[str, str], *, grid: tuple[int, int], paper: bool) -> list[str]:
+def _figure_section(
+    written: Mapping[str, str], *, grid: tuple[int, int], paper: bool, best_by: str
+) -> list[str]:
     """The figures with captions that say what this report's figures show: the map's own
-    size, and the paper's markers only where they were drawn (a robot's store has none)."""
+    size, the rule that named each node's best, and the paper's markers only where they were
+    drawn (a robot's store has none)."""
     rows, cols = grid
+    rule = "fitness" if best_by == "fitness" else f"the `{best_by}` strategy's rule"
     captions = {
         "context_map": f"Figure 2 (ours): the trained {rows}x{cols} context map, each node "
         "coloured by its normalised time of drive; outlines mark the nodes each training "
@@ -127,7 +139,8 @@ def _figure_section(written: Mapping[str, str], *, grid: tuple[int, int], paper:
         "fitness": "Figure 3 (ours): each behaviour's fitness (positive votes / votes) per "
         "room, with 95% Wilson intervals and wins/votes"
         + ("; diamonds are the paper's values." if paper else "."),
-        "behavior_map": "Figure 4 (ours): the best behaviour of every node of the trained map.",
+        "behavior_map": "Figure 4 (ours): the best behaviour of every node of the trained map, "
+        f"named by {rule}, as the robot names the behaviour it performs there.",
     }
     lines = ["## Figures", ""]
     for key, name in written.items():
@@ -181,6 +194,7 @@ def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
             training_rooms=[p.large_room, p.small_room],
             paper=paper_markers(),
             labels=labels,
+            best_rule=run.best_rule(),
         )
         stats = [room_stats(store, r) for r in (p.large_room, p.small_room)]
         cm = store.latest_map()
@@ -283,7 +297,7 @@ def run_markdown(
         "",
         *_room_table(stats, labels),
         "",
-        *_figure_section(written, grid=grid, paper=True),
+        *_figure_section(written, grid=grid, paper=True, best_by=summary["strategy"]),
     ]
     return "\n".join(lines) + "\n"
 
@@ -387,12 +401,17 @@ def write_store_report(
     out: str | Path,
     *,
     validation_votes: tuple[int, int] | None = None,
+    strategy: Strategy | None = None,
 ) -> dict[str, Any]:
     """The figures, ``summary.json`` and ``report.md`` of the store in ``state_dir``.
 
     Rooms are the labels the store recorded. ``validation_votes`` = (preferred, observers)
-    from a lab's own validation study adds the exact one-sided binomial test.
+    from a lab's own validation study adds the exact one-sided binomial test. ``strategy``
+    names a node's best behaviour (the validation picks, Figure 4) by its
+    :meth:`~app.learning.Strategy.best`: the robot's configured one, so the report names what
+    the robot performs (default: the paper's rule, :func:`app.learning.empirical_best`).
     """
+    best_rule = strategy.best if strategy is not None else None
     out = output_dir(out)
     labels = behaviour_names()
     with Store.open(store_path(state_dir), create=False, readonly=True) as store:
@@ -409,8 +428,10 @@ def write_store_report(
         validation_nodes = room_nodes(store, cm, validation=True)
         picks: dict[str, list[int | None]] = {}
         for room, nodes in validation_nodes.items():
-            picks[room] = [cm.best_behavior(node) for node in nodes.elements()]
-        written = write_figures(store, out, training_rooms=trained, labels=labels)
+            picks[room] = [cm.best_behavior(node, best_rule) for node in nodes.elements()]
+        written = write_figures(
+            store, out, training_rooms=trained, labels=labels, best_rule=best_rule
+        )
         totals = store.totals()
     summary: dict[str, Any] = {
         "state_dir": str(state_dir),
@@ -419,6 +440,7 @@ def write_store_report(
             room: {"attempt_picks": p, "nodes": [list(n) for n in validation_nodes[room]]}
             for room, p in picks.items()
         },
+        "picks_by": strategy.name if strategy is not None else "fitness",
         "measurements": totals.measurements,
         "interactions": totals.interactions,
         "votes": totals.votes,
@@ -492,7 +514,7 @@ def store_markdown(
         "",
         *_room_table(stats, labels),
         "",
-        *_figure_section(written, grid=grid, paper=False),
+        *_figure_section(written, grid=grid, paper=False, best_by=summary["picks_by"]),
     ]
     return "\n".join(lines) + "\n"
 
