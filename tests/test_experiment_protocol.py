@@ -238,3 +238,61 @@ def test_the_trees_randomness_is_not_the_maps_nor_the_peoples(tmp_path):
         rt.close()
     assert np.allclose(drawn, tree)  # the runtime's generator is that separate stream
     assert not np.allclose(drawn, np.random.default_rng(seed).random(8))
+
+
+def _record(run):
+    """Everything a run's summary is made of, less wall-clock times."""
+    from app.experiment.summary import experiment_summary
+
+    summary = experiment_summary(run)
+    for key in ("wall_s", "state_dir", "figures"):
+        summary.pop(key, None)
+    for session in summary.get("sessions", []):
+        session.pop("wall_s", None)
+    with Store.open(store_path(run.state_dir), create=False, readonly=True) as store:
+        cm = store.latest_map()
+        stored = (
+            [(m.node, m.raw, m.mode, m.room) for m in store.measurements()],
+            [(i.node, i.shown, i.winner, i.strategy, i.room) for i in store.interactions()],
+            cm.vectors.tolist(),
+            cm.wins.tolist(),
+            cm.votes.tolist(),
+        )
+    sessions = [(s.phase, s.room, s.sim_s, s.measurements, s.interactions) for s in run.sessions]
+    return summary, stored, sessions, run.validation, run.participants
+
+
+def test_a_shared_phase_one_gives_the_runs_separate_ones_give(tmp_path):
+    """The repeat runs phase one once per seed for all strategies: that must change nothing."""
+    from app.experiment.protocol import run_protocols
+
+    strategies = ("thompson", "paper")
+    shared = run_protocols(
+        6,
+        strategies,
+        state_dirs=[tmp_path / f"shared-{s}" for s in strategies],
+        protocol=REDUCED,
+    )
+    assert [r.strategy for r in shared] == list(strategies)
+    for strategy, run in zip(strategies, shared, strict=True):
+        alone = run_protocol(
+            6, strategy, state_dir=tmp_path / f"alone-{strategy}", protocol=REDUCED
+        )
+        assert _record(run) == _record(alone)
+        assert run.learning.strategy == strategy
+    # and the strategies did take different paths in phase two (else the check proves little)
+    assert _record(shared[0])[1][1] != _record(shared[1])[1][1]
+
+
+def test_run_protocols_refuses_bad_arguments(tmp_path):
+    from app.experiment.protocol import run_protocols
+
+    with pytest.raises(ValueError, match="one state directory per strategy"):
+        run_protocols(1, ("paper", "thompson"), state_dirs=[tmp_path / "a"], protocol=REDUCED)
+    with pytest.raises(ValueError, match="named twice"):
+        run_protocols(1, ("paper", "paper"), state_dirs=[tmp_path / "a", tmp_path / "b"])
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "x").write_text("")
+    with pytest.raises(ValueError, match="is not empty"):
+        run_protocols(1, ("paper", "thompson"), state_dirs=[tmp_path / "a", tmp_path / "b"])
+    assert not (tmp_path / "a").exists()  # refused before anything ran

@@ -182,3 +182,28 @@ def test_the_room_difference_is_counted_from_the_training_counts_of_any_run_file
     f = aggregate({"s": [differ, same]})["s"]["findings"]["rooms_differ"]
     assert (f["count"], f["rate"]) == (1, 0.5)
     assert f["ci95"] == pytest.approx(list(wilson_interval(1, 2)))
+
+
+def test_one_job_per_seed_runs_only_the_strategies_not_yet_on_disk(tmp_path, monkeypatch):
+    """A seed's strategies share one worker job (and so phase one); a resumed repeat asks
+    that job only for the runs it lacks."""
+    import app.experiment.repeats as repeats
+
+    run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)
+    jobs = []
+    real = repeats.one_run
+
+    def spy(job):
+        jobs.append((job[0], job[1]))
+        return real(job)
+
+    monkeypatch.setattr(repeats, "one_run", spy)
+    runs = run_repeats(["paper", "thompson"], [1, 2], tmp_path, protocol=TINY, jobs=1)
+    assert jobs == [(("thompson",), 1), (("paper", "thompson"), 2)]
+    assert {p.name for p in (tmp_path / "runs").iterdir()} == {
+        "paper-1.json",
+        "paper-2.json",
+        "thompson-1.json",
+        "thompson-2.json",
+    }
+    assert [s["strategy"] for s in runs["thompson"]] == ["thompson", "thompson"]

@@ -30,9 +30,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import random
+import shutil
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -330,6 +331,18 @@ class _Runner:
         self._next_seed = 0
         self._session_start = 0.0
 
+    def continued(self, config: Config, state_dir: Path) -> _Runner:
+        """A runner for ``config`` that goes on from where this one is, in ``state_dir``: a
+        copy of this runner's store (closed between sessions) and of its sessions so far.
+        The next session gets the seed this runner's next would have."""
+        if self.participants:
+            raise ProtocolError("only a runner that has met no participant can be continued")
+        shutil.copytree(self.state_dir, state_dir, dirs_exist_ok=True)
+        other = _Runner(config, self.protocol, state_dir, self.seed, self.progress)
+        other.sessions = list(self.sessions)
+        other._next_seed = self._next_seed
+        return other
+
     def _world_seed(self) -> int:
         seq = self._seeds[self._next_seed]
         self._next_seed += 1
@@ -508,15 +521,77 @@ def run_protocol(
     gets one line per finished session. Raises :class:`ProtocolError` if a phase cannot be
     completed and ValueError for bad arguments.
     """
+    (run,) = run_protocols(
+        seed,
+        (strategy,),
+        state_dirs=(state_dir,),
+        protocol=protocol,
+        base_config=base_config,
+        progress=progress,
+    )
+    return run
+
+
+def run_protocols(
+    seed: int,
+    strategies: Sequence[str],
+    *,
+    state_dirs: Sequence[str | Path],
+    protocol: Protocol | None = None,
+    base_config: Config | None = None,
+    progress: Callable[[str], None] | None = None,
+    finished: Callable[[ProtocolRun], None] | None = None,
+) -> list[ProtocolRun]:
+    """:func:`run_protocol` for each of ``strategies`` with one ``seed``, each into its own
+    state directory, running phase one once.
+
+    Phase one (exploring both rooms) builds the map from time-of-drive samples and makes no
+    choice a strategy could influence: with one seed it is the same, to the byte, for every
+    strategy (``tests/test_experiment_protocol.py`` checks the runs against separate ones).
+    So it runs once, into the first state directory, and the store is copied into the others
+    before phase two; each run's ``wall_s`` counts the shared phase. The copies' explore runs
+    keep the first strategy's config in their run records (nothing reads it back). A repeat
+    of two strategies saves about 7% of its time this way. ``finished(run)`` is called as
+    each run completes, so a caller can keep it before a later strategy's run fails.
+    """
     protocol = protocol if protocol is not None else Protocol()
-    state = Path(state_dir)
-    if state.exists() and any(state.iterdir()):
-        raise ValueError(f"{state} is not empty: the protocol starts from a fresh store")
-    config = experiment_config(seed, strategy, base_config)
+    if not strategies or len(strategies) != len(state_dirs):
+        raise ValueError("need one state directory per strategy, and at least one strategy")
+    if len(set(strategies)) != len(strategies):
+        raise ValueError(f"a strategy is named twice: {', '.join(strategies)}")
+    states = [Path(d) for d in state_dirs]
+    for state in states:
+        if state.exists() and any(state.iterdir()):
+            raise ValueError(f"{state} is not empty: the protocol starts from a fresh store")
+    configs = [experiment_config(seed, strategy, base_config) for strategy in strategies]
     t0 = time.perf_counter()
-    runner = _Runner(config, protocol, state, seed, progress)
+    first = _Runner(configs[0], protocol, states[0], seed, progress)
     for room in (protocol.large_room, protocol.small_room):
-        runner.explore(room)
+        first.explore(room)
+    shared_s = time.perf_counter() - t0
+    runners = [first]
+    for config, state in zip(configs[1:], states[1:], strict=True):
+        runners.append(first.continued(config, state))
+    runs = []
+    for strategy, config, runner in zip(strategies, configs, runners, strict=True):
+        t1 = time.perf_counter()
+        run = _phase_two(runner, seed, strategy, config, protocol, shared_s, t1)
+        runs.append(run)
+        if finished is not None:
+            finished(run)
+    return runs
+
+
+def _phase_two(
+    runner: _Runner,
+    seed: int,
+    strategy: str,
+    config: Config,
+    protocol: Protocol,
+    shared_s: float,
+    t0: float,
+) -> ProtocolRun:
+    """Training phase two and the validation, after ``runner``'s phase one."""
     for room in (protocol.large_room, protocol.small_room):
         runner.train(room)
     attempts = runner.validate(protocol.validation_room)
@@ -541,12 +616,12 @@ def run_protocol(
         seed=seed,
         strategy=strategy,
         protocol=protocol,
-        state_dir=state,
+        state_dir=runner.state_dir,
         sessions=tuple(runner.sessions),
         participants=tuple(runner.participants),
         validation=validation,
         model=model,
-        wall_s=time.perf_counter() - t0,
+        wall_s=shared_s + time.perf_counter() - t0,
         learning=config.learning,
     )
 
@@ -565,5 +640,6 @@ __all__ = [
     "experiment_config",
     "pick_of_attempts",
     "run_protocol",
+    "run_protocols",
     "simulate_observers",
 ]

@@ -1,8 +1,9 @@
 """Many seeds of the protocol per strategy, in parallel, and how often the paper's findings hold.
 
-Each (strategy, seed) is one full :func:`~app.experiment.protocol.run_protocol` in its own
-temporary state directory, run in a :class:`multiprocessing.pool.Pool` worker (one process per
-core by default: the robot loop is single-threaded Python). Each run's ``summary.json`` data
+Each (strategy, seed) is one full run of the protocol in its own temporary state directory;
+the strategies of one seed run in one :class:`multiprocessing.pool.Pool` worker (one process
+per core by default: the robot loop is single-threaded Python), which runs their common phase
+one once (:func:`~app.experiment.protocol.run_protocols`). Each run's ``summary.json`` data
 is written to ``OUT/runs/STRATEGY-SEED.json`` as soon as it finishes, so an interrupted repeat
 resumes where it stopped (finished runs are read back, not run again) and the aggregate can
 be recomputed from the files alone (:func:`aggregate`).
@@ -67,29 +68,42 @@ def run_file(out: Path, strategy: str, seed: int) -> Path:
     return out / "runs" / f"{strategy}-{seed}.json"
 
 
-Job = tuple[str, int, dict[str, Any], str, Config | None]
+#: (strategies, seed, protocol fields, out, base config): the runs one worker makes.
+Job = tuple[tuple[str, ...], int, dict[str, Any], str, Config | None]
 
 
-def one_run(job: Job) -> dict[str, Any]:
-    """Worker: run the protocol for (strategy, seed) in a temporary store; its summary."""
-    from app.experiment.protocol import run_protocol
+def one_run(job: Job) -> list[dict[str, Any]]:
+    """Worker: run the protocol for each strategy with the seed, in temporary stores (phase
+    one once: :func:`~app.experiment.protocol.run_protocols`); their summaries, each written
+    to its run file as soon as that run is done."""
+    from app.experiment.protocol import ProtocolRun, run_protocols
     from app.experiment.summary import experiment_summary
 
-    strategy, seed, protocol_fields, out, base = job
+    strategies, seed, protocol_fields, out, base = job
     protocol = Protocol(**protocol_fields)
-    with tempfile.TemporaryDirectory(prefix=f"affecta-{strategy}-{seed}-") as tmp:
-        run = run_protocol(
-            seed, strategy, state_dir=Path(tmp) / "state", protocol=protocol, base_config=base
-        )
+    summaries = []
+
+    def keep(run: ProtocolRun) -> None:
         summary = experiment_summary(run)
-    summary["base_config"] = _config_fingerprint(base)
-    summary = json.loads(json.dumps(summary))  # exactly what a resumed repeat reads back
-    path = run_file(Path(out), strategy, seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    part = path.with_suffix(".part")
-    part.write_text(json.dumps(summary, indent=1), encoding="utf-8")
-    os.replace(part, path)  # a finished file is a whole file
-    return summary
+        summary["base_config"] = _config_fingerprint(base)
+        summary = json.loads(json.dumps(summary))  # exactly what a resumed repeat reads back
+        path = run_file(Path(out), run.strategy, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        part = path.with_suffix(".part")
+        part.write_text(json.dumps(summary, indent=1), encoding="utf-8")
+        os.replace(part, path)  # a finished file is a whole file
+        summaries.append(summary)
+
+    with tempfile.TemporaryDirectory(prefix=f"affecta-{seed}-") as tmp:
+        run_protocols(
+            seed,
+            strategies,
+            state_dirs=[Path(tmp) / f"state-{s}" for s in strategies],
+            protocol=protocol,
+            base_config=base,
+            finished=keep,
+        )
+    return summaries
 
 
 def run_repeats(
@@ -121,6 +135,7 @@ def run_repeats(
     fingerprint = _config_fingerprint(base_config)
     todo: list[Job] = []
     for seed in seeds:  # seed by seed, so an interrupted repeat compares like with like
+        missing = []
         for strategy in strategies:
             path = run_file(out, strategy, seed)
             if path.exists() and not path.is_file():
@@ -129,7 +144,9 @@ def run_repeats(
             if cached is not None:
                 results[(strategy, seed)] = cached
             else:
-                todo.append((strategy, seed, fields, str(out), base_config))
+                missing.append(strategy)
+        if missing:  # one job per seed: its strategies share phase one
+            todo.append((tuple(missing), seed, fields, str(out), base_config))
     total = len(strategies) * len(seeds)
     if results:
         log.info("repeats: %d of %d runs already in %s", len(results), total, out / "runs")
@@ -140,7 +157,7 @@ def run_repeats(
             _collect(finished, results, progress, total)
         else:
             with _worker_context().Pool(
-                jobs, initializer=_one_thread_per_worker, maxtasksperchild=20
+                jobs, initializer=_one_thread_per_worker, maxtasksperchild=10
             ) as pool:
                 _collect(pool.imap_unordered(one_run, todo), results, progress, total)
     return {s: [results[(s, seed)] for seed in seeds] for s in strategies}
@@ -180,10 +197,11 @@ def _collect(
     progress: Callable[[dict[str, Any], int, int], None] | None,
     total: int,
 ) -> None:
-    for summary in finished:
-        results[(summary["strategy"], summary["seed"])] = summary
-        if progress is not None:
-            progress(summary, len(results), total)
+    for summaries in finished:
+        for summary in summaries:
+            results[(summary["strategy"], summary["seed"])] = summary
+            if progress is not None:
+                progress(summary, len(results), total)
 
 
 def _config_fingerprint(base: Config | None) -> Any:
