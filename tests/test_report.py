@@ -115,3 +115,52 @@ def test_the_picks_are_named_by_the_configured_strategy(state, tmp_path):
         nodes = room_nodes(store, cm, validation=True)["4x4"]
     expected = [rule(cm.wins[r, c], cm.votes[r, c]) for r, c in nodes.elements()]
     assert s["validation"]["4x4"]["attempt_picks"] == expected
+
+
+def _files(out):
+    return {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+
+def test_a_new_report_leaves_no_figure_of_the_previous_one(state, tmp_path):
+    from tree_fixtures import open_runtime
+
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 0
+    assert (out / "fitness.png").is_file()
+    explored = tmp_path / "explored"
+    rt = open_runtime(explored, "explore", people=0)
+    try:
+        rt.run(seconds=120)
+    finally:
+        rt.close()
+    assert main(["report", "--state", str(explored), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert "fitness" not in s["figures"]  # no votes: no fitness figure ...
+    assert not (out / "fitness.png").exists()  # ... and not the last report's beside it
+    assert set(_files(out)) == {"summary.json", "report.md", *s["figures"].values()}
+
+
+def test_a_report_that_fails_keeps_the_previous_one_whole(state, tmp_path, monkeypatch, capsys):
+    from tree_fixtures import open_runtime
+
+    from app.experiment import figures
+
+    other = tmp_path / "other"  # another store: its figures differ from the first report's
+    rt = open_runtime(other, "explore", people=0)
+    try:
+        rt.run(seconds=120)
+    finally:
+        rt.close()
+    out = tmp_path / "out"
+    (out / "notes").mkdir(parents=True)  # the user's own things in --out are not touched
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 0
+    before = _files(out)
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(figures, "behavior_map_figure", full_disk)
+    assert main(["report", "--state", str(other), "--out", str(out)]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert _files(out) == before
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["notes"]

@@ -7,8 +7,15 @@ each worker's protocol run, whose work is then lost).
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
+import shutil
 import tempfile
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 
 def output_dir(out: str | Path) -> Path:
@@ -31,4 +38,30 @@ def output_dir(out: str | Path) -> Path:
     return out
 
 
-__all__ = ["output_dir"]
+@contextlib.contextmanager
+def staged_report(out: Path, files: Sequence[str]) -> Iterator[Path]:
+    """A fresh directory inside ``out`` to write a report's ``files`` into.
+
+    When the block ends normally, what was written there replaces the previous report in
+    ``out``: each file is moved in with :func:`os.replace` (whole or not at all), the one
+    named last (``report.md``) last, and any of ``files`` the new report did not write (a
+    figure it had no data for) is removed, so no stale figure sits beside a report that does
+    not describe it. When the block raises, ``out`` keeps the previous report, whole, and the
+    partial one is deleted. Other things in ``out`` (a run's ``state/``, a repeat's
+    ``runs/``) are never touched.
+    """
+    stage = Path(tempfile.mkdtemp(prefix=".report-", dir=out))
+    try:
+        yield stage
+        written = [name for name in files if (stage / name).is_file()]
+        for name in files:
+            if name not in written and (out / name).is_file():
+                log.info("%s: removed, the new report has no such file", out / name)
+                (out / name).unlink()
+        for name in written:
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+__all__ = ["output_dir", "staged_report"]

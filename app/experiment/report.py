@@ -23,7 +23,7 @@ from typing import Any
 
 from app.context_map import ContextMap
 from app.experiment import figures
-from app.experiment.outdir import output_dir
+from app.experiment.outdir import output_dir, staged_report
 from app.experiment.protocol import ProtocolRun
 from app.experiment.repeats import FINDINGS, MEANS, MORE_FINDINGS
 from app.experiment.summary import (
@@ -45,6 +45,8 @@ REPORT_FILE = "report.md"
 CONTEXT_MAP_FILE = "context_map.png"
 FITNESS_FILE = "fitness.png"
 BEHAVIOR_MAP_FILE = "behavior_map.png"
+#: A report's files, ``report.md`` last: it is moved in last (see :func:`staged_report`).
+REPORT_FILES = (CONTEXT_MAP_FILE, FITNESS_FILE, BEHAVIOR_MAP_FILE, SUMMARY_FILE, REPORT_FILE)
 
 
 def behaviour_names() -> dict[int, str]:
@@ -187,10 +189,13 @@ def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
     summary = experiment_summary(run)
     labels = behaviour_names()
     p = run.protocol
-    with Store.open(store_path(run.state_dir), create=False, readonly=True) as store:
+    with (
+        staged_report(out, REPORT_FILES) as stage,
+        Store.open(store_path(run.state_dir), create=False, readonly=True) as store,
+    ):
         written = write_figures(
             store,
-            out,
+            stage,
             training_rooms=[p.large_room, p.small_room],
             paper=paper_markers(),
             labels=labels,
@@ -198,11 +203,12 @@ def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
         )
         stats = [room_stats(store, r) for r in (p.large_room, p.small_room)]
         cm = store.latest_map()
-    summary["figures"] = written
-    write_json(out / SUMMARY_FILE, summary)
-    (out / REPORT_FILE).write_text(
-        run_markdown(summary, stats, written, labels, grid=(cm.rows, cm.cols)), encoding="utf-8"
-    )
+        summary["figures"] = written
+        write_json(stage / SUMMARY_FILE, summary)
+        (stage / REPORT_FILE).write_text(
+            run_markdown(summary, stats, written, labels, grid=(cm.rows, cm.cols)),
+            encoding="utf-8",
+        )
     return summary
 
 
@@ -326,8 +332,9 @@ def write_repeats(
         "jobs": jobs,
         "runs_dir": "runs",
     }
-    write_json(out / SUMMARY_FILE, summary)
-    (out / REPORT_FILE).write_text(repeats_markdown(summary), encoding="utf-8")
+    with staged_report(out, (SUMMARY_FILE, REPORT_FILE)) as stage:
+        write_json(stage / SUMMARY_FILE, summary)
+        (stage / REPORT_FILE).write_text(repeats_markdown(summary), encoding="utf-8")
     return summary
 
 
@@ -414,50 +421,52 @@ def write_store_report(
     best_rule = strategy.best if strategy is not None else None
     out = output_dir(out)
     labels = behaviour_names()
-    with Store.open(store_path(state_dir), create=False, readonly=True) as store:
-        if not store.has_map():
-            raise ValueError(f"{state_dir}: the store holds no map yet")
-        rooms = rooms_in(store)
-        cm = store.latest_map()
-        trained = [
-            r
-            for r in rooms
-            if any(m.room == r and m.mode != "validate" for m in store.measurements(room=r))
-        ]
-        stats = [room_stats(store, r, cm.n_behaviors) for r in trained]
-        validation_nodes = room_nodes(store, cm, validation=True)
-        picks: dict[str, list[int | None]] = {}
-        for room, nodes in validation_nodes.items():
-            picks[room] = [cm.best_behavior(node, best_rule) for node in nodes.elements()]
-        written = write_figures(
-            store, out, training_rooms=trained, labels=labels, best_rule=best_rule
-        )
-        totals = store.totals()
-    summary: dict[str, Any] = {
-        "state_dir": str(state_dir),
-        "rooms": {s.room: s.to_json() for s in stats},
-        "validation": {
-            room: {"attempt_picks": p, "nodes": [list(n) for n in validation_nodes[room]]}
-            for room, p in picks.items()
-        },
-        "picks_by": strategy.name if strategy is not None else "fitness",
-        "measurements": totals.measurements,
-        "interactions": totals.interactions,
-        "votes": totals.votes,
-        "figures": written,
-    }
-    if validation_votes is not None:
-        k, n = validation_votes
-        summary["validation_test"] = {
-            "preferred": k,
-            "observers": n,
-            "p_value": binomial_test(k, n),
-            "p_value_normal": binomial_test_normal(k, n),
+    with staged_report(out, REPORT_FILES) as stage:
+        with Store.open(store_path(state_dir), create=False, readonly=True) as store:
+            if not store.has_map():
+                raise ValueError(f"{state_dir}: the store holds no map yet")
+            rooms = rooms_in(store)
+            cm = store.latest_map()
+            trained = [
+                r
+                for r in rooms
+                if any(m.room == r and m.mode != "validate" for m in store.measurements(room=r))
+            ]
+            stats = [room_stats(store, r, cm.n_behaviors) for r in trained]
+            validation_nodes = room_nodes(store, cm, validation=True)
+            picks: dict[str, list[int | None]] = {}
+            for room, nodes in validation_nodes.items():
+                picks[room] = [cm.best_behavior(node, best_rule) for node in nodes.elements()]
+            written = write_figures(
+                store, stage, training_rooms=trained, labels=labels, best_rule=best_rule
+            )
+            totals = store.totals()
+        summary: dict[str, Any] = {
+            "state_dir": str(state_dir),
+            "rooms": {s.room: s.to_json() for s in stats},
+            "validation": {
+                room: {"attempt_picks": p, "nodes": [list(n) for n in validation_nodes[room]]}
+                for room, p in picks.items()
+            },
+            "picks_by": strategy.name if strategy is not None else "fitness",
+            "measurements": totals.measurements,
+            "interactions": totals.interactions,
+            "votes": totals.votes,
+            "figures": written,
         }
-    write_json(out / SUMMARY_FILE, summary)
-    (out / REPORT_FILE).write_text(
-        store_markdown(summary, stats, written, labels, grid=(cm.rows, cm.cols)), encoding="utf-8"
-    )
+        if validation_votes is not None:
+            k, n = validation_votes
+            summary["validation_test"] = {
+                "preferred": k,
+                "observers": n,
+                "p_value": binomial_test(k, n),
+                "p_value_normal": binomial_test_normal(k, n),
+            }
+        write_json(stage / SUMMARY_FILE, summary)
+        (stage / REPORT_FILE).write_text(
+            store_markdown(summary, stats, written, labels, grid=(cm.rows, cm.cols)),
+            encoding="utf-8",
+        )
     return summary
 
 
@@ -524,6 +533,7 @@ __all__ = [
     "CONTEXT_MAP_FILE",
     "FITNESS_FILE",
     "REPORT_FILE",
+    "REPORT_FILES",
     "SUMMARY_FILE",
     "behaviour_names",
     "paper_markers",
