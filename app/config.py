@@ -391,6 +391,9 @@ class WebConfig:
     heartbeat_s: float = field(default=10.0, metadata=_opt(_in_range(0.05, 300)))
     #: Most event streams (open pages) at once; more are refused with 503.
     max_streams: int = field(default=32, metadata=_opt(_in_range(1, 1000)))
+    #: Most event streams one other machine may hold (more get 429), so one device cannot
+    #: lock the rest out; this machine (the robot's own screen) is not limited per client.
+    max_streams_per_client: int = field(default=4, metadata=_opt(_in_range(1, 1000)))
     #: Wrong tokens one client may send per minute before its votes are refused with 429.
     token_attempts_per_min: int = field(default=10, metadata=_opt(_in_range(1, 1000)))
 

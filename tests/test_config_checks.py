@@ -26,6 +26,8 @@ from app.store import Store, store_path
         ({"learning": {"prior": [-1.0, 1.0]}}, "learning.prior"),
         ({"map": {"rows": 100000}}, "map.rows"),
         ({"map": {"cols": 2**63 - 1}}, "map.cols"),
+        ({"web": {"max_streams_per_client": 0}}, "web.max_streams_per_client"),
+        ({"web": {"max_streams_per_client": 1001}}, "web.max_streams_per_client"),
     ],
 )
 def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_web_server import Pace
 from web_browser import browser_or_skip, chromium, console_errors, screenshot, wait_for
 
 from app.clock import VirtualClock
@@ -319,6 +320,43 @@ def test_the_thank_you_stays_after_the_robot_closes_the_question(driver, robot):
     assert visible(driver, "vote-message") and "the first" in text(driver, "vote-message")
     robot.votebox.open((2, 2), 0, 2, labels=("a", "b"), now=robot.clock.now(), timeout_s=30)
     wait_for("the next question to clear it", lambda: not visible(driver, "vote-message"))
+
+
+def shown_seconds(driver: Any) -> int:
+    """The countdown's number, from "N s left"."""
+    shown = text(driver, "vote-time")
+    assert shown.endswith(" s left"), shown
+    return int(shown.split()[0])
+
+
+def test_the_countdown_runs_at_the_simulations_pace(driver, robot):
+    """``affecta simulate --pace 5``: the deadline is on the simulated clock, so the countdown
+    loses five seconds each real second (counted in real seconds it falls far behind)."""
+    pace = Pace(robot.clock, 5.0)
+    try:
+        wait_for("the pace measured", lambda: robot.server.clock_rate.rate() is not None)
+        question = robot.votebox.open(
+            (1, 2), 0, 3, labels=("calm", "loud"), now=robot.clock.now(), timeout_s=60
+        )
+        driver.get(robot.server.url + "/vote")
+        live(driver)
+        wait_for("the countdown", lambda: text(driver, "vote-time").endswith(" s left"))
+        wait_for("ten simulated seconds", lambda: question.deadline - robot.clock.now() < 50)
+        shown, truth = shown_seconds(driver), question.deadline - robot.clock.now()
+        assert abs(shown - truth) <= 3, (shown, truth)
+    finally:
+        pace.stop()
+
+
+def test_the_countdown_stands_still_while_the_simulation_does(driver, robot):
+    """A simulation's clock that does not move (paused, or a test's) spends none of the time."""
+    wait_for("the pace measured", lambda: robot.server.clock_rate.rate() == 0.0)
+    robot.votebox.open((1, 2), 0, 3, labels=("calm", "loud"), now=robot.clock.now(), timeout_s=30)
+    driver.get(robot.server.url + "/vote")
+    live(driver)
+    wait_for("the countdown", lambda: text(driver, "vote-time") == "30 s left")
+    js(driver, "return new Promise(r => setTimeout(r, 1500))")
+    assert text(driver, "vote-time") == "30 s left"
 
 
 def test_the_token_in_the_printed_link_is_taken_once_and_a_new_code_replaces_it(driver, tmp_path):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import http.client
 import json
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.clock import VirtualClock
+from app.clock import MonotonicClock, VirtualClock
 from app.config import ConfigError, WebConfig, config_from_dict
 from app.context_map import ContextMap
 from app.events import EventHub
@@ -516,6 +517,201 @@ def test_too_many_streams_are_refused_and_stop_ends_streams(hub, votebox, clock)
         leftover += chunk
     assert server.stream_count == 0
     stream.close()
+
+
+# ---- event-stream slots --------------------------------------------------------------------
+
+
+def open_events(port: int, host: str = "127.0.0.1", source: str | None = None) -> Any:
+    """GET /events from ``source`` (an address of this machine): (status, headers, JSON body or
+    None, the still-open connection of an accepted stream or None)."""
+    conn = http.client.HTTPConnection(
+        host, port, timeout=5, source_address=None if source is None else (source, 0)
+    )
+    conn.request("GET", "/events")
+    response = conn.getresponse()
+    headers = {k.lower(): v for k, v in response.getheaders()}
+    if response.status == 200:
+        return response.status, headers, None, (conn, response)
+    body = json.loads(response.read())
+    conn.close()
+    return response.status, headers, body, None
+
+
+def hang_up(stream: Any) -> None:
+    """Close a page's stream as a browser does (the response holds the socket too)."""
+    conn, response = stream
+    response.close()
+    conn.close()
+
+
+def wait_until(what: str, check: Any, timeout: float = 3.0) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:  # real time: the server notices a hang-up in real time
+        if result := check():
+            return result
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def a_lan_address() -> str:
+    from app.web.server import lan_addresses
+
+    for address in lan_addresses():
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((address, 0))
+            except OSError:
+                continue
+        return address
+    pytest.skip("this machine has no network address to connect from as another device")
+
+
+def test_one_device_cannot_take_every_stream_and_a_closed_page_frees_its_slot(hub, votebox, clock):
+    lan = a_lan_address()  # connecting to it, this machine is a device on the network
+    with make_server(hub, votebox, clock, host="0.0.0.0") as server:
+        assert (server.config.max_streams, server.config.max_streams_per_client) == (32, 4)
+        phone = [open_events(server.port, lan) for _ in range(4)]
+        assert [p[0] for p in phone] == [200] * 4
+        status, headers, body, _ = open_events(server.port, lan)
+        assert status == 429 and headers["retry-after"] == "5"
+        assert body == {"error": "this device already follows the robot on 4 pages; close one"}
+        assert server.stream_count == 4
+        status, _, _, face = open_events(server.port, "127.0.0.1")  # the robot's own screen
+        assert status == 200
+        # A page that closes its stream frees the slot at once, not a heartbeat (10 s) later.
+        hang_up(phone.pop()[3])
+        wait_until("the slot to be freed", lambda: server.stream_count == 4)
+        status, _, _, again = open_events(server.port, lan)
+        assert status == 200
+        for stream in [*(p[3] for p in phone), face, again]:
+            hang_up(stream)
+        wait_until("every slot to be freed", lambda: server.stream_count == 0)
+
+
+class PhonesOnLoopback(WebServer):
+    """Counts 127.0.0.2 and up as other machines: they stand for phones on the Wi-Fi (one
+    machine has one network address, and may have none)."""
+
+    def is_local_client(self, address: str) -> bool:
+        return address == "127.0.0.1"
+
+
+def test_the_robots_own_screen_keeps_a_reserve_that_devices_cannot_take(hub, votebox, clock):
+    config = WebConfig(port=0, max_streams=6, max_streams_per_client=2)
+    with PhonesOnLoopback(hub, votebox, config=config, clock=clock) as server:
+        assert server.local_reserve == 2  # devices share 6 - 2
+        port = server.port
+        a = [open_events(port, source="127.0.0.2") for _ in range(2)]
+        status, _, body, _ = open_events(port, source="127.0.0.2")
+        assert status == 429 and "close one" in body["error"]
+        b = [open_events(port, source="127.0.0.3") for _ in range(2)]
+        assert [s[0] for s in a + b] == [200] * 4
+        status, headers, body, _ = open_events(port, source="127.0.0.4")
+        assert status == 503 and headers["retry-after"] == "5"
+        assert body == {"error": "too many devices are following the robot; try later"}
+        face = [open_events(port, source="127.0.0.1") for _ in range(2)]
+        assert [s[0] for s in face] == [200, 200]  # the reserve
+        status, headers, body, _ = open_events(port, source="127.0.0.1")
+        assert status == 503 and "too many pages" in body["error"] and "retry-after" in headers
+        hang_up(a.pop()[3])
+        wait_until("the device's slot to be freed", lambda: server.stream_count == 5)
+        status, _, _, c = open_events(port, source="127.0.0.4")
+        assert status == 200
+        for stream in [*a, *b, *face]:
+            hang_up(stream[3])
+        hang_up(c)
+        wait_until("every slot to be freed", lambda: server.stream_count == 0)
+
+
+def test_per_client_limits_count_an_ipv4_client_of_a_dual_stack_socket_once():
+    from app.web.server import client_key
+
+    assert client_key("::ffff:192.0.2.7") == client_key("192.0.2.7") == "192.0.2.7"
+    assert client_key("fe80::1%eth0") == "fe80::1"
+    assert client_key("not an address") == "not an address"
+
+
+# ---- the question's countdown --------------------------------------------------------------
+
+
+class Pace:
+    """Moves a virtual clock at ``rate`` simulated seconds per real second, as
+    ``Runtime.run(pace=...)`` does in ``affecta simulate --pace``, until :meth:`stop`."""
+
+    def __init__(self, clock: VirtualClock, rate: float) -> None:
+        self.clock, self.rate = clock, rate
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        last = time.monotonic()
+        while not self.done.wait(0.02):
+            now = time.monotonic()
+            self.clock.advance(self.rate * (now - last))
+            last = now
+
+    def stop(self) -> None:
+        self.done.set()
+        self.thread.join()
+
+
+def test_the_clock_rate_is_measured_against_real_time():
+    from app.web.clockrate import ClockRate
+
+    robot, real = VirtualClock(100.0), VirtualClock()
+    rate = ClockRate(robot, real=real.now, window_s=5.0, interval_s=0.25)
+    assert rate.rate() is None  # nothing to tell yet
+    for _ in range(8):  # --pace 4
+        real.advance(0.25)
+        robot.advance(1.0)
+        rate.sample()
+    assert rate.rate() == pytest.approx(4.0)
+    for _ in range(24):  # the simulation stands still for 6 s: its clock does not move
+        real.advance(0.25)
+        rate.sample()
+    assert rate.rate() == 0.0
+    assert ClockRate(MonotonicClock()).rate() == 1.0  # the robot's clock is real time
+
+
+def test_the_question_says_how_fast_the_robots_clock_runs(hub, votebox, clock):
+    pace = Pace(clock, 4.0)
+    try:
+        with make_server(hub, votebox, clock) as server:
+            wait_until("a measured rate", lambda: server.clock_rate.rate() is not None)
+            stream = Stream(server)
+            try:
+                stream.messages(1)  # no question yet
+                question = ask(votebox, clock)
+                (opened,) = stream.messages(1)
+                assert opened["data"]["id"] == question.id
+                assert opened["data"]["clock_rate"] == pytest.approx(4.0, rel=0.25)
+                _, _, state = Client(server).request("GET", "/api/state")
+                assert state["question"]["clock_rate"] == pytest.approx(4.0, rel=0.25)
+                left = state["question"]["remaining_s"]
+                assert left == pytest.approx(question.deadline - state["now"])
+            finally:
+                stream.close()
+    finally:
+        pace.stop()
+    real, box = MonotonicClock(), VoteBox()
+    with WebServer(hub, box, config=WebConfig(port=0), clock=real) as server:
+        box.open((0, 0), 0, 1, labels=("a", "b"), now=real.now(), timeout_s=30)
+        _, _, state = Client(server).request("GET", "/api/state")
+        assert state["question"]["clock_rate"] == 1.0
+
+
+def test_a_page_that_connects_late_is_sent_the_time_left_now(server, votebox, clock):
+    ask(votebox, clock, timeout_s=30)
+    clock.advance(12)
+    stream = Stream(server)
+    try:
+        (replayed,) = [m for m in stream.messages(1) if isinstance(m, dict)]
+        assert replayed["kind"] == "question" and replayed["data"]["open"] is True
+        assert replayed["data"]["remaining_s"] == pytest.approx(18.0)  # not the 30 it opened with
+    finally:
+        stream.close()
 
 
 def test_web_face_publishes_each_change_and_refuses_bad_ones(hub, clock):

@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from app.clock import Clock
@@ -181,11 +181,19 @@ def publish_link(
 
 
 def question_data(
-    question: Question | None, answer: Answer | None, *, now: float
+    question: Question | None,
+    answer: Answer | None,
+    *,
+    now: float,
+    clock_rate: float | None = None,
 ) -> dict[str, Any]:
     """The ``question`` payload: the open question (or ``open: false``) as the vote page needs it.
 
-    ``remaining_s`` is the time left at ``now`` (the robot's clock means nothing to a browser).
+    ``remaining_s`` is the time left at ``now`` (the robot's clock means nothing to a browser),
+    and ``clock_rate`` how many of those seconds pass per real second (1 on the robot; in
+    simulation the measured pace, see :class:`~app.web.clockrate.ClockRate`; None when not
+    known yet), so the page can count down between events: in real seconds a countdown is
+    wrong whenever a simulation runs faster or slower than real time.
     """
     if question is None:
         return {"open": False, "id": None}
@@ -198,33 +206,63 @@ def question_data(
         "labels": list(question.labels),
         "deadline": question.deadline,
         "remaining_s": max(0.0, question.deadline - now),
+        "clock_rate": clock_rate,
         "answered": answer is not None,
         "choice": None if answer is None else answer.choice,
     }
+
+
+def refreshed_question(
+    data: Mapping[str, Any], *, now: float, clock_rate: float | None
+) -> dict[str, Any]:
+    """A ``question`` payload brought up to ``now``.
+
+    An event's ``remaining_s`` is the time left when it was published; a page that connects
+    later is sent the latest event again, and would count down from a time already spent.
+    """
+    out = dict(data)
+    deadline = out.get("deadline")
+    if out.get("open") is True and isinstance(deadline, int | float):
+        out["remaining_s"] = max(0.0, float(deadline) - now)
+        out["clock_rate"] = clock_rate
+    return out
 
 
 class QuestionBridge:
     """Publishes ``question`` events whenever the vote box opens, answers or closes a question.
 
     :class:`~app.votes.VoteBox` has no way to unsubscribe, so :meth:`detach` only silences the
-    listener; a server that stops and starts again makes a new bridge.
+    listener; a server that stops and starts again makes a new bridge. ``clock_rate`` gives the
+    robot clock's current rate for each payload (see :func:`question_data`).
     """
 
-    def __init__(self, votebox: VoteBox, hub: EventHub, clock: Clock) -> None:
+    def __init__(
+        self,
+        votebox: VoteBox,
+        hub: EventHub,
+        clock: Clock,
+        *,
+        clock_rate: Callable[[], float | None] | None = None,
+    ) -> None:
         self._votebox = votebox
         self._hub = hub
         self._clock = clock
+        self._clock_rate = clock_rate
         self._active = threading.Event()
         self._active.set()
         votebox.subscribe(self._on_vote_event)
         self.publish_current()
 
+    def _rate(self) -> float | None:
+        return None if self._clock_rate is None else self._clock_rate()
+
     def publish_current(self) -> None:
         """Publish the vote box's state now (so a fresh page starts from the truth)."""
         question = self._votebox.current
         answer = None if question is None else self._votebox.answer_for(question.id)
-        data = question_data(question, answer, now=self._clock.now())
-        self._hub.publish(QUESTION, self._clock.now(), **data)
+        now = self._clock.now()
+        data = question_data(question, answer, now=now, clock_rate=self._rate())
+        self._hub.publish(QUESTION, now, **data)
 
     def _on_vote_event(self, event: str, item: Question | Answer | None) -> None:
         if not self._active.is_set():
@@ -237,7 +275,7 @@ class QuestionBridge:
         else:
             question = self._votebox.current
             answer = None if question is None else self._votebox.answer_for(question.id)
-            data = question_data(question, answer, now=now)
+            data = question_data(question, answer, now=now, clock_rate=self._rate())
         self._hub.publish(QUESTION, now, **data)
 
     def detach(self) -> None:

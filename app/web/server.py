@@ -4,8 +4,12 @@ Standard library only (:class:`http.server.ThreadingHTTPServer`): nothing to ins
 and a handful of browsers is all a robot ever serves. Each request gets a thread; an event
 stream (``/events``, server-sent events) holds its thread and reads its own bounded
 :class:`~app.events.Subscription`, so a slow or vanished browser never blocks the robot (the
-hub drops that subscriber's oldest events instead). Idle streams get a comment line every
-``heartbeat_s``; writing it to a dead client fails, and the stream is dropped.
+hub drops that subscriber's oldest events instead). Idle streams get a ``ping`` every
+``heartbeat_s``; writing it to a dead client fails, and the stream is dropped. A page that
+closes its stream is noticed within :data:`HANGUP_POLL_S`, so its slot is free again at once.
+Streams are limited in all (``max_streams``) and per other machine (``max_streams_per_client``),
+with a reserve for this machine, so no device on the network can lock the others, or the
+robot's own screen, out of live updates.
 
 Every request is checked before anything happens, and a refusal is a 4xx JSON error
 ``{"error": "..."}`` that changed nothing. No endpoint can move the robot: the only write is a
@@ -14,14 +18,18 @@ vote, through :meth:`VoteBox.submit <app.votes.VoteBox.submit>` like every other
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import http.server
 import importlib.resources
+import ipaddress
 import json
 import logging
 import re
+import select
 import socket
 import threading
+import time
 from collections.abc import Mapping
 from http import HTTPStatus
 from pathlib import Path
@@ -34,7 +42,8 @@ from app.config import WebConfig, is_loopback_host
 from app.events import Event, EventHub, Subscription
 from app.votes import CHOICES, VoteBox, VoteRefused
 from app.web.api import StoreReader, to_json
-from app.web.schema import QuestionBridge, question_data
+from app.web.clockrate import ClockRate
+from app.web.schema import QUESTION, QuestionBridge, question_data, refreshed_question
 from app.web.security import (
     SECURITY_HEADERS,
     TOKEN_HEADER,
@@ -67,6 +76,12 @@ VOTE_PATH = "/api/vote"
 _QUESTION_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _VOTE_KEYS = frozenset({"question_id", "choice", "token"})
 
+#: Seconds a refused event stream is told to wait (``Retry-After``): slots free up as pages
+#: close, which the server notices within :data:`HANGUP_POLL_S`.
+STREAM_RETRY_AFTER_S = 5
+#: How often an idle event stream checks whether its page hung up (seconds of real time).
+HANGUP_POLL_S = 0.5
+
 
 def _load_static() -> dict[str, tuple[bytes, str]]:
     """Every file under ``app/web/static`` (package data), read once at start."""
@@ -85,6 +100,37 @@ def _load_static() -> dict[str, tuple[bytes, str]]:
 def _refusal_status(reason: str) -> int:
     """The HTTP status for a :class:`VoteRefused` reason: 404 unknown question, else 409."""
     return 404 if reason.startswith("unknown question") else 409
+
+
+def client_key(address: str) -> str:
+    """The address per-client limits count: an IPv4 client of a dual-stack ("::") socket, which
+    it writes as ``::ffff:a.b.c.d``, counts as ``a.b.c.d`` (and an IPv6 zone is dropped)."""
+    try:
+        ip = ipaddress.ip_address(address.split("%", 1)[0])
+    except ValueError:
+        return address
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        return str(ip.ipv4_mapped)
+    return str(ip)
+
+
+def hung_up(sock: socket.socket) -> bool:
+    """Whether the peer closed ``sock``: it reads as ready, yet there is nothing to read.
+
+    An event stream's browser sends nothing after its request, so readable-but-empty means the
+    page closed (or reset) the connection; without this check its slot stays taken until a
+    write fails, a heartbeat or two later.
+    """
+    try:
+        if hasattr(select, "poll"):  # (no FD_SETSIZE limit, unlike select.select)
+            poller = select.poll()
+            poller.register(sock, select.POLLIN)
+            ready = bool(poller.poll(0))
+        else:
+            ready = bool(select.select([sock], [], [], 0)[0])
+        return ready and sock.recv(1, socket.MSG_PEEK) == b""
+    except (OSError, ValueError):  # reset, or already closed
+        return True
 
 
 def lan_addresses() -> list[str]:
@@ -112,7 +158,8 @@ class WebServer:
     ``votebox`` None makes a read-only server (``affecta serve --state DIR``: a stored run's
     dashboard, no voting). ``store_path`` is the robot's store file, read read-only for the map,
     votes and measurements. ``clock`` is the robot's clock: votes are timed with it, against the
-    question's deadline.
+    question's deadline, and its rate against real time is measured (:attr:`clock_rate`) so the
+    pages count a question's time down at the simulation's pace.
     """
 
     def __init__(
@@ -143,7 +190,10 @@ class WebServer:
         self._httpd: _HTTPServer | None = None
         self._thread: threading.Thread | None = None
         self._bridge: QuestionBridge | None = None
-        self._streams: set[Subscription] = set()
+        self.clock_rate = ClockRate(clock)
+        # each open stream and the client it counts against (None: this machine)
+        self._streams: dict[Subscription, str | None] = {}
+        self._per_client: collections.Counter[str] = collections.Counter()
         self._streams_lock = threading.Lock()
         self._stopping = threading.Event()
         self._urls: list[str] = []
@@ -190,8 +240,11 @@ class WebServer:
             ) from exc
         self._httpd = httpd
         self._stopping.clear()
+        self.clock_rate.start()
         if self.votebox is not None:
-            self._bridge = QuestionBridge(self.votebox, self.hub, self.clock)
+            self._bridge = QuestionBridge(
+                self.votebox, self.hub, self.clock, clock_rate=self.clock_rate.rate
+            )
         port = self.port
         host = self.config.host
         if host in ("0.0.0.0", "::", ""):
@@ -225,6 +278,7 @@ class WebServer:
         if self._bridge is not None:
             self._bridge.detach()
             self._bridge = None
+        self.clock_rate.stop()
         self.reader.close()
         self._httpd = None
         self._thread = None
@@ -244,6 +298,16 @@ class WebServer:
         with self._streams_lock:
             return len(self._streams)
 
+    @property
+    def local_reserve(self) -> int:
+        """Streams only this machine may open: one client's worth (at most half of them all),
+        so however many devices on the network follow the robot, its own screen gets in."""
+        return min(self.config.max_streams_per_client, self.config.max_streams // 2)
+
+    def is_local_client(self, address: str) -> bool:
+        """Whether a request from ``address`` comes from this machine (the robot's own screen)."""
+        return is_loopback_host(address)
+
     def state(self, *, local: bool = False) -> dict[str, Any]:
         """``/api/state``: what the pages need to start: mode, voting, question, latest events.
 
@@ -255,7 +319,7 @@ class WebServer:
         if self.votebox is not None:
             current = self.votebox.current
             answer = None if current is None else self.votebox.answer_for(current.id)
-            question = question_data(current, answer, now=now)
+            question = question_data(current, answer, now=now, clock_rate=self.clock_rate.rate())
         latest = {
             kind: {"seq": ev.seq, "at": ev.at, "data": dict(ev.data)}
             for kind, ev in self.hub.latest().items()
@@ -304,20 +368,65 @@ class WebServer:
 
     # ---- event streams ---------------------------------------------------------------------
 
-    def _open_stream(self) -> Subscription:
+    def _open_stream(self, client: str) -> Subscription:
+        """A subscription for one more stream to ``client``, or :class:`HttpError` saying why not.
+
+        Another machine may hold ``max_streams_per_client`` streams (then 429), and all other
+        machines together ``max_streams`` less :attr:`local_reserve` (then 503): a device that
+        opens page after page, with no token needed to follow the robot, must not take every
+        slot. This machine is limited by ``max_streams`` alone (a local browser's tabs, and the
+        robot's own face, all share one address).
+        """
+        retry = (("Retry-After", str(STREAM_RETRY_AFTER_S)),)
+        key = None if self.is_local_client(client) else client_key(client)
+        config = self.config
         with self._streams_lock:
             if self._stopping.is_set():
                 raise HttpError(503, "the server is stopping")
-            if len(self._streams) >= self.config.max_streams:
-                raise HttpError(503, "too many pages are following the robot; close one")
+            if key is not None:
+                if self._per_client[key] >= config.max_streams_per_client:
+                    raise HttpError(
+                        429,
+                        f"this device already follows the robot on {self._per_client[key]} "
+                        "pages; close one",
+                        headers=retry,
+                    )
+                if self._per_client.total() >= config.max_streams - self.local_reserve:
+                    raise HttpError(
+                        503, "too many devices are following the robot; try later", headers=retry
+                    )
+            if len(self._streams) >= config.max_streams:
+                raise HttpError(
+                    503, "too many pages are following the robot; close one", headers=retry
+                )
             sub = self.hub.subscribe()
-            self._streams.add(sub)
+            self._streams[sub] = key
+            if key is not None:
+                self._per_client[key] += 1
             return sub
 
     def _close_stream(self, sub: Subscription) -> None:
+        """Free the stream's slot (and its client's)."""
         sub.close()
         with self._streams_lock:
-            self._streams.discard(sub)
+            key = self._streams.pop(sub, None)
+            if key is not None:
+                self._per_client[key] -= 1
+                if self._per_client[key] <= 0:
+                    del self._per_client[key]  # (a scan of addresses leaves nothing behind)
+
+    def _replay(self) -> list[Event]:
+        """The latest event of each kind, oldest first, for a stream that (re)connects; an
+        open question's time left is brought up to now (see :func:`refreshed_question`)."""
+        out: list[Event] = []
+        for event in sorted(self.hub.latest().values(), key=lambda e: e.seq):
+            if event.kind == QUESTION and event.data.get("open") is True:
+                data = refreshed_question(
+                    event.data, now=self.clock.now(), clock_rate=self.clock_rate.rate()
+                )
+                event = Event(event.seq, event.kind, event.at, data)
+            out.append(event)
+        return out
 
 
 def _netloc(url: str) -> str | None:
@@ -500,7 +609,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             body, ctype = app.static[name]
             self._send(200, body, ctype)
         elif path == "/api/state":
-            self._json(200, app.state(local=is_loopback_host(self.client_address[0])))
+            self._json(200, app.state(local=app.is_local_client(self.client_address[0])))
         elif path == "/api/map":
             data = self._from_store(app.reader.map, "no map has been stored yet")
             self._json(200, data)
@@ -538,7 +647,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
     def _stream(self) -> None:
         """The live event stream: the latest event of each kind, then every new one."""
         app = self.app
-        sub = app._open_stream()
+        sub = app._open_stream(self.client_address[0])
         try:
             self.send_response(200)
             self.send_header("Content-Type", "text/event-stream; charset=utf-8")
@@ -550,21 +659,35 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             # Reconnect quickly after a blip; then the current state, oldest kind first.
             out = [b"retry: 1000\n\n"]
             sent: dict[str, int] = {}
-            for latest in sorted(app.hub.latest().values(), key=lambda e: e.seq):
+            for latest in app._replay():
                 out.append(sse_message(latest))
                 sent[latest.kind] = latest.seq
             self.wfile.write(b"".join(out))
             self.wfile.flush()
+            heartbeat = app.config.heartbeat_s
+            last_write = next_check = time.monotonic()
             while not app._stopping.is_set():
-                event = sub.get(timeout=app.config.heartbeat_s)
+                now = time.monotonic()
+                if now >= next_check:
+                    next_check = now + HANGUP_POLL_S
+                    if hung_up(self.connection):  # free the slot now, not a heartbeat later
+                        log.debug("event stream to %s: the page hung up", self.address_string())
+                        break
+                wait = min(next_check, last_write + heartbeat) - now
+                event = sub.get(timeout=max(0.0, wait))
                 if event is None:
                     if sub.closed:
                         break
+                    if time.monotonic() - last_write < heartbeat:
+                        continue
                     # A named event, not a comment: the page sees it and knows the link lives.
                     self.wfile.write(b"event: ping\ndata: {}\n\n")
                 elif event.seq > sent.get(event.kind, 0):
                     self.wfile.write(sse_message(event))
+                else:
+                    continue
                 self.wfile.flush()
+                last_write = time.monotonic()
         except (BrokenPipeError, ConnectionResetError, TimeoutError, OSError) as exc:
             log.debug("event stream to %s ended: %s", self.address_string(), exc)
         finally:

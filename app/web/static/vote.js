@@ -39,12 +39,21 @@ const VotePanel = (() => {
     tick();
   }
 
+  // The deadline is on the robot's clock, which in simulation runs at its own pace (or stands
+  // still): the server says how many of its seconds pass per real second (clock_rate, 1 on
+  // the robot), and each question message brings a fresh remaining_s to count down from.
+  function clockRate() {
+    const rate = question.clock_rate;
+    return typeof rate === "number" && Number.isFinite(rate) && rate >= 0 ? rate : 1;
+  }
+
   function tick() {
     if (!question.open || typeof question.remaining_s !== "number") {
       Affecta.setText("vote-time", "");
       return;
     }
-    const left = Math.max(0, question.remaining_s - (performance.now() - receivedAt) / 1000);
+    const realS = (performance.now() - receivedAt) / 1000;
+    const left = Math.max(0, question.remaining_s - clockRate() * realS);
     Affecta.setText("vote-time", question.answered ? "answered" : `${Math.ceil(left)} s left`);
   }
 
