@@ -79,9 +79,16 @@ def votebox() -> VoteBox:
 def make_server(hub: EventHub, votebox: VoteBox | None, clock: VirtualClock, **kw: Any) -> Any:
     store_path = kw.pop("store_path", None)
     gate_clock = kw.pop("gate_clock", None)
+    best_rule = kw.pop("best_rule", None)
     config = WebConfig(port=0, **kw)
     return WebServer(
-        hub, votebox, config=config, store_path=store_path, clock=clock, gate_clock=gate_clock
+        hub,
+        votebox,
+        config=config,
+        store_path=store_path,
+        clock=clock,
+        gate_clock=gate_clock,
+        best_rule=best_rule,
     )
 
 
@@ -404,6 +411,27 @@ def test_the_api_serves_the_stored_map_votes_and_measurements(tmp_path, hub, vot
         memory.record_interaction(nodes[2], (1, 2), 2, source="web", strategy="t", room="hall")
         _, _, data = client.request("GET", "/api/map")
         assert data["best"] == memory.map.best_behavior_map().tolist()
+    memory.close()
+
+
+def test_the_map_names_each_nodes_best_by_the_robots_strategy(tmp_path, hub, votebox, clock):
+    """At a node where 0 won both its duels and 1 won 9 of 10, fitness names 0 and Thompson's
+    posterior mean 1: the dashboard shows what the robot with that strategy performs."""
+    from app.learning import ThompsonStrategy
+
+    path = tmp_path / "affecta.db"
+    nodes, memory = make_store(path, clock)
+    node = nodes[1]
+    memory.record_interaction(node, (0, 3), 0, source="sim", strategy="thompson", room="hall")
+    for i in range(10):
+        winner = 1 if i < 9 else 2
+        memory.record_interaction(node, (1, 2), winner, source="sim", strategy="thompson")
+    cm = memory.map
+    thompson = ThompsonStrategy()
+    assert cm.best_behavior(node) != cm.best_behavior(node, thompson.best)  # they do differ
+    with make_server(hub, votebox, clock, store_path=path, best_rule=thompson.best) as server:
+        _, _, data = Client(server).request("GET", "/api/map")
+    assert data["best"] == cm.best_behavior_map(thompson.best).tolist()
     memory.close()
 
 

@@ -31,7 +31,12 @@ def start_web(config: Config, rt: Runtime, state: Path, *, fallback_port: bool) 
 
     def server(web_config: WebConfig) -> WebServer:
         return WebServer(
-            rt.hub, rt.votebox, config=web_config, store_path=store_path(state), clock=rt.clock
+            rt.hub,
+            rt.votebox,
+            config=web_config,
+            store_path=store_path(state),
+            clock=rt.clock,
+            best_rule=rt.services.strategy.best,  # the map page shows what the robot performs
         )
 
     web = server(config.web)

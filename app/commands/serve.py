@@ -16,6 +16,7 @@ from app.cli import UserError, add_config_option, add_state_option
 from app.clock import MonotonicClock
 from app.commands._common import config_from_args
 from app.events import EventHub
+from app.learning import make_strategy
 from app.store import Store, StoreError, resolve_state_dir, store_path
 from app.web import WebServer
 
@@ -55,7 +56,14 @@ def _serve(args: argparse.Namespace) -> int:
         Store.open(path, create=False, readonly=True).close()
     except StoreError as exc:
         raise UserError(str(exc)) from None
-    server = WebServer(EventHub(), None, config=web, store_path=path, clock=MonotonicClock())
+    server = WebServer(
+        EventHub(),
+        None,
+        config=web,
+        store_path=path,
+        clock=MonotonicClock(),
+        best_rule=make_strategy(config.learning).best,  # as the robot with this config names it
+    )
     try:
         urls = server.start()
     except OSError as exc:

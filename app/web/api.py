@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from app.context_map import ContextMap
+from app.learning import BestRule
 from app.store import Store, StoreError
 
 log = logging.getLogger(__name__)
@@ -50,12 +51,14 @@ def to_json(value: Any) -> bytes:
     return json.dumps(plain(value), separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
-def map_data(cm: ContextMap) -> dict[str, Any]:
+def map_data(cm: ContextMap, best_rule: BestRule | None = None) -> dict[str, Any]:
     """``/api/map``: the grid, what each dimension is, the node vectors and the best behaviour.
 
     ``vectors[r][c][i]`` is node (r, c)'s value of attribute ``attributes[i]`` (0..1);
-    ``best[r][c]`` the node's best behaviour, -1 where no vote has reached it; ``votes[r][c]``
-    the (neighbourhood-weighted) votes the node holds, summed over behaviours.
+    ``best[r][c]`` the node's best behaviour by ``best_rule`` (the robot's strategy's, so the
+    dashboard shows what the robot performs; default the paper's fitness rule), -1 where no
+    vote has reached it; ``votes[r][c]`` the (neighbourhood-weighted) votes the node holds,
+    summed over behaviours.
     """
     return {
         "rows": cm.rows,
@@ -64,7 +67,7 @@ def map_data(cm: ContextMap) -> dict[str, Any]:
         "weights": cm.weights.tolist(),
         "n_behaviors": cm.n_behaviors,
         "vectors": cm.vectors.tolist(),
-        "best": cm.best_behavior_map().tolist(),
+        "best": cm.best_behavior_map(best_rule).tolist(),
         "votes": cm.votes.sum(axis=2).tolist(),
     }
 
@@ -76,8 +79,9 @@ class StoreReader:
     opening is retried on each request until it succeeds.
     """
 
-    def __init__(self, path: Path | None) -> None:
+    def __init__(self, path: Path | None, *, best_rule: BestRule | None = None) -> None:
         self._path = path
+        self._best_rule = best_rule
         self._store: Store | None = None
         self._lock = threading.Lock()
 
@@ -98,7 +102,7 @@ class StoreReader:
         store = self._open()
         if store is None or not store.has_map():
             return None
-        return map_data(store.latest_map())
+        return map_data(store.latest_map(), self._best_rule)
 
     def votes(self) -> dict[str, Any] | None:
         """``/api/votes``: per room and behaviour the times shown, votes and wins; totals."""

@@ -40,6 +40,7 @@ from app import __version__
 from app.clock import Clock, MonotonicClock
 from app.config import WebConfig, is_loopback_host
 from app.events import Event, EventHub, Subscription
+from app.learning import BestRule
 from app.votes import CHOICES, VoteBox, VoteRefused
 from app.web.api import StoreReader, to_json
 from app.web.clockrate import ClockRate
@@ -159,7 +160,8 @@ class WebServer:
     dashboard, no voting). ``store_path`` is the robot's store file, read read-only for the map,
     votes and measurements. ``clock`` is the robot's clock: votes are timed with it, against the
     question's deadline, and its rate against real time is measured (:attr:`clock_rate`) so the
-    pages count a question's time down at the simulation's pace.
+    pages count a question's time down at the simulation's pace. ``best_rule`` names a node's
+    best behaviour on the map page: the robot's strategy's (see :func:`~app.web.api.map_data`).
     """
 
     def __init__(
@@ -171,12 +173,15 @@ class WebServer:
         store_path: Path | None = None,
         clock: Clock,
         gate_clock: Clock | None = None,
+        best_rule: BestRule | None = None,
     ) -> None:
         self.hub = hub
         self.votebox = votebox
         self.config = config
         self.clock = clock
-        self.reader = StoreReader(None if store_path is None else Path(store_path))
+        self.reader = StoreReader(
+            None if store_path is None else Path(store_path), best_rule=best_rule
+        )
         token = (config.token or new_pairing_token()) if config.token_required else None
         # the wrong-token limit is per real minute (``gate_clock``, for tests): a simulation's
         # clock runs hundreds of times faster, which would let a guesser try thousands a minute
