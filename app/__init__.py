@@ -12,6 +12,21 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 __version__ = "0.1.0"
 
-from app.hookspecs import hookimpl  # noqa: E402  plugins write `from app import hookimpl`
+from typing import TYPE_CHECKING  # noqa: E402
+
+if TYPE_CHECKING:
+    from app.hookspecs import hookimpl
+
+
+def __getattr__(name: str) -> object:
+    """``from app import hookimpl`` (what plugins write) imports pluggy on first use only:
+    most commands (``affecta status``, ``--help``, ``map show``) load no plugin, and pluggy's
+    import is a tenth of their start-up."""
+    if name == "hookimpl":
+        from app.hookspecs import hookimpl
+
+        return hookimpl
+    raise AttributeError(f"module 'app' has no attribute {name!r}")
+
 
 __all__ = ["__version__", "hookimpl"]

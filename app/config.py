@@ -143,13 +143,16 @@ class PaperStrategyConfig:
     verify_partner: str = field(default="random", metadata=_opt(choices=("random", "runner_up")))
 
 
+#: The learning strategies a config may name (:data:`app.learning.STRATEGIES` builds them;
+#: kept here, without numpy, so the command line can list them without importing it).
+STRATEGY_NAMES: tuple[str, ...] = ("thompson", "paper", "uniform")
+
+
 @dataclass(frozen=True)
 class LearningConfig:
     """How the robot picks the two behaviours it shows."""
 
-    strategy: str = field(
-        default="thompson", metadata=_opt(choices=("thompson", "paper", "uniform"))
-    )
+    strategy: str = field(default="thompson", metadata=_opt(choices=STRATEGY_NAMES))
     #: Beta prior of the Thompson strategy (alpha, beta), in votes.
     prior: tuple[float, float] = field(default=(1.0, 1.0), metadata=_opt(_beta_prior))
     paper: PaperStrategyConfig = field(default_factory=PaperStrategyConfig)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import py_trees
 
+from app import modes
 from app.config import Config
 from behaviors.candidates import PickCandidates
 from behaviors.common import FinishRound
@@ -37,8 +38,8 @@ from behaviors.safety import SafetyGuard
 from behaviors.speech import Speak
 from behaviors.vote import AskForVote
 
-MODES: tuple[str, ...] = ("explore", "train", "validate")
-FORMATS: tuple[str, ...] = ("ascii", "unicode", "dot")
+MODES = modes.MODES
+FORMATS = modes.TREE_FORMATS
 
 
 def create_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:

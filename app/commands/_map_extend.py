@@ -12,8 +12,6 @@ import argparse
 
 from app.cli import UserError, add_config_option, seed_value
 from app.commands._common import config_from_args
-from app.map_attributes import extend_store
-from app.plugins import load_plugins
 from app.store import StoreError, resolve_state_dir
 
 
@@ -47,6 +45,9 @@ def register_extend(actions: argparse._SubParsersAction) -> None:
 
 
 def _extend(args: argparse.Namespace) -> int:
+    from app.map_attributes import extend_store
+    from app.plugins import load_plugins
+
     config = config_from_args(args)
     plugins = load_plugins(config)
     attribute = plugins.attributes.get(args.attribute)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from app import benchmark
+from app.modes import MODES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t = which.add_parser(
         "tree", help="CPU per tick of the robot loop vs a bare py_trees tree; simulated speed"
     )
-    t.add_argument("--mode", choices=("explore", "train", "validate"), default="train")
+    t.add_argument("--mode", choices=MODES, default="train")
     t.add_argument("--seconds", type=float, default=1800.0, help="simulated seconds to run")
     t.add_argument(
         "--sensing",
@@ -41,6 +41,8 @@ def _tree(args: argparse.Namespace) -> int:
 
 
 def _map(args: argparse.Namespace) -> int:
+    from app import benchmark
+
     rounds = max(1, args.rounds)
     small_n, big_n = (200, 10) if args.quick else (2000, 60)
     print("context map: µs per sample, ours = locate + update + record_vote,")

@@ -14,7 +14,6 @@ import json
 from app.cli import add_config_option, add_state_option
 from app.commands._common import config_from_args
 from app.config import ConfigError
-from app.doctor import Check, render, run_checks
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _doctor(args: argparse.Namespace) -> int:
+    from app.doctor import Check, render, run_checks
+
     if not args.wait > 0:
         from app.cli import UserError
 

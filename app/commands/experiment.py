@@ -18,7 +18,7 @@ from typing import Any
 
 from app.cli import UserError, add_config_option, seed_value
 from app.commands._common import config_from_args
-from app.learning import STRATEGIES
+from app.config import STRATEGY_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--strategy",
         default=None,
         metavar="NAME[,NAME...]",
-        help=f"learning strategy ({', '.join(sorted(STRATEGIES))}); a comma-separated "
+        help=f"learning strategy ({', '.join(sorted(STRATEGY_NAMES))}); a comma-separated "
         "list with --repeats (default: paper; paper,thompson with --repeats)",
     )
     p.add_argument(
@@ -78,8 +78,8 @@ def parse_strategies(text: str | None, default: str) -> list[str]:
     for name in names:
         if not name:
             raise UserError(f"--strategy: empty name in {text!r}")
-        if name not in STRATEGIES:
-            known = ", ".join(sorted(STRATEGIES))
+        if name not in STRATEGY_NAMES:
+            known = ", ".join(sorted(STRATEGY_NAMES))
             raise UserError(f"--strategy: unknown strategy {name!r} (known: {known})")
         if name not in out:
             out.append(name)

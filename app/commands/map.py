@@ -9,13 +9,17 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option
 from app.commands._common import config_from_args
 from app.commands._map_extend import register_extend
-from app.context_map import ContextMap
-from app.learning import Strategy, make_strategy
-from app.store import Store, StoreError, Totals, resolve_state_dir, store_path
+from app.store import Store, StoreError, resolve_state_dir, store_path
+
+if TYPE_CHECKING:
+    from app.context_map import ContextMap
+    from app.learning import Strategy
+    from app.store import Totals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _show(args: argparse.Namespace) -> int:
+    from app.learning import make_strategy
+
     config = config_from_args(args)
     try:
         state_dir = resolve_state_dir(args.state, config.store.state_dir, create=False)

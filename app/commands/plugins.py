@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
 
 from app.cli import add_config_option
 from app.commands._common import config_from_args
-from app.plugins import PluginInfo, load_plugins
+
+if TYPE_CHECKING:
+    from app.plugins import PluginInfo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,6 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _plugins(args: argparse.Namespace) -> int:
+    from app.plugins import load_plugins
+
     config = config_from_args(args)
     plugins = load_plugins(config)
     if args.json:

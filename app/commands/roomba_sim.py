@@ -5,7 +5,10 @@ talk to the simulator as if it were the robot on a USB adapter: the command open
 prints exactly one line ``pty: /dev/pts/N`` and serves the Open Interface on it (15 ms
 stream frames on the monotonic clock) until SIGINT or SIGTERM, then exits 0. ``--status-file``
 keeps a JSON snapshot of the robot (mode, wheel speeds, pose, encoders) up to date, so a test
-or a person can see what the robot is doing without a second serial client.
+or a person can see what the robot is doing without a second serial client. ``--control``
+reads lines from standard input that act on the robot as a hand would (press its buttons, lift
+a wheel, put a cliff under it: :mod:`app.hardware.sim_control`), each answered by one line.
+It is off by default: a background job that reads its terminal is stopped by the shell.
 """
 
 from __future__ import annotations
@@ -15,14 +18,17 @@ import json
 import os
 import select
 import signal
+import sys
 import tty
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from app.cli import UserError, seed_value
-from app.clock import MonotonicClock
-from app.hardware.sim_roomba import Pose, SimRoomba
-from app.sim.room import room_from_label
+
+if TYPE_CHECKING:
+    from app.hardware.sim_control import SimControl
+    from app.hardware.sim_roomba import Pose, SimRoomba
 
 FAULTS = ("junk", "bad-checksum", "dock-text")
 _STATUS_PERIOD_S = 0.02
@@ -57,10 +63,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--status-file", type=Path, default=None, help="keep a JSON snapshot of the robot here"
     )
+    parser.add_argument(
+        "--control",
+        action="store_true",
+        help="read lines from stdin that press buttons, lift wheels, put cliffs ('press clean', "
+        "'drop left on', 'cliff front_left on', 'pause 2', 'place X,Y,THETA', 'status')",
+    )
     parser.set_defaults(handler=_run)
 
 
+class _ControlInput:
+    """Control lines from standard input, answered on standard output (see ``--control``)."""
+
+    def __init__(self, control: SimControl) -> None:
+        self.control = control
+        self.fd = sys.stdin.fileno()
+        self.closed = False
+        self._buffer = b""
+
+    def read(self, now: float) -> None:
+        try:
+            data = os.read(self.fd, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        if not data:  # end of input: the robot goes on serving
+            self.closed = True
+            data = b"\n" if self._buffer else b""
+        self._buffer += data
+        while b"\n" in self._buffer:
+            raw, self._buffer = self._buffer.split(b"\n", 1)
+            line = raw.decode("utf-8", errors="replace").strip()
+            if line:
+                print(self.control.handle(line, now), flush=True)
+
+
 def _parse_pose(text: str | None) -> Pose | None:
+    from app.hardware.sim_roomba import Pose
+
     if text is None:
         return None
     try:
@@ -77,6 +116,11 @@ def _write_status(path: Path, sim: SimRoomba) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from app.clock import MonotonicClock
+    from app.hardware.sim_control import SimControl
+    from app.hardware.sim_roomba import SimRoomba
+    from app.sim.room import room_from_label
+
     if args.fault_every <= 0:
         raise UserError(f"--fault-every must be > 0, got {args.fault_every}")
     try:
@@ -101,9 +145,15 @@ def _run(args: argparse.Namespace) -> int:
         pending = bytearray()
         next_fault = clock.now() + args.fault_every
         next_status = clock.now()
+        control = _ControlInput(SimControl(sim)) if args.control else None
         while not stopping:
-            ready, _, _ = select.select([master], [], [], 0.002)
-            if ready:
+            watched = [master] if control is None or control.closed else [master, control.fd]
+            ready, _, _ = select.select(watched, [], [], 0.002)
+            if control is not None:
+                if control.fd in ready:
+                    control.read(clock.now())
+                control.control.poll(clock.now())
+            if master in ready:
                 try:
                     data = os.read(master, 4096)
                 except (BlockingIOError, InterruptedError):

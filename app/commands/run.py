@@ -13,9 +13,8 @@ import sys
 
 from app.cli import UserError, add_config_option, add_state_option
 from app.commands._common import StartupSignals, config_from_args
+from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
-
-MODES = ("explore", "train", "validate")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

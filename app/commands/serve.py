@@ -13,12 +13,8 @@ import dataclasses
 import threading
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.clock import MonotonicClock
 from app.commands._common import config_from_args
-from app.events import EventHub
-from app.learning import make_strategy
 from app.store import Store, StoreError, resolve_state_dir, store_path
-from app.web import WebServer
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,6 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from app.clock import MonotonicClock
+    from app.events import EventHub
+    from app.learning import make_strategy
+    from app.web import WebServer
+
     config = config_from_args(args)
     web = config.web
     changes = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}

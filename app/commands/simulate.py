@@ -19,16 +19,13 @@ from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option, positive_number, seed_value
 from app.commands._common import StartupSignals, config_from_args
-from app.config import Config, parse_room
-from app.learning import STRATEGIES
-from app.memory import MapMismatchError
+from app.config import STRATEGY_NAMES, Config, parse_room
+from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
 
 if TYPE_CHECKING:  # (imported when a simulation runs: the commands load fast)
     from app.runtime import Runtime
     from app.sim.world import SimWorld
-
-MODES = ("explore", "train", "validate")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--people", type=int, help="people who come, one after another (default: 3)")
     p.add_argument("--seed", type=seed_value, help="seed everything (room, people, map, choices)")
-    p.add_argument("--strategy", choices=sorted(STRATEGIES), help="learning strategy")
+    p.add_argument("--strategy", choices=sorted(STRATEGY_NAMES), help="learning strategy")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     p.add_argument(
         "--web",
@@ -100,6 +97,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     from app.behavior_table import BehaviorTableError
+    from app.memory import MapMismatchError
     from app.runtime import Runtime
     from app.sim.world import SimWorld
 

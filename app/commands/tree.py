@@ -6,15 +6,14 @@ import argparse
 
 from app.cli import add_config_option
 from app.commands._common import config_from_args
+from app.modes import MODES, TREE_FORMATS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from trees.factory import FORMATS, MODES
-
     p = sub.add_parser("tree", help="draw the behaviour tree of a mode")
     add_config_option(p)
     p.add_argument("--mode", choices=MODES, default="train", help="which tree (default: train)")
-    p.add_argument("--format", choices=FORMATS, default="ascii", help="ascii, unicode or dot")
+    p.add_argument("--format", choices=TREE_FORMATS, default="ascii", help="ascii, unicode or dot")
     p.set_defaults(handler=_tree)
 
 
