@@ -827,6 +827,12 @@ class Store:
                 for r in rows
             ]
 
+    def last_strategy(self) -> str | None:
+        """The learning strategy of the latest interaction (None before the first): what chose
+        the robot's pairs, and so what names the best it performs."""
+        rows = self._query("SELECT strategy FROM interactions ORDER BY id DESC LIMIT 1", ())
+        return None if not rows else str(rows[0][0])
+
     def vote_counts(self) -> list[VoteCount]:
         """Per room and behaviour: times shown, votes taken part in, wins. Sorted by room
         (unknown room first) then behaviour; behaviours never shown in a room are absent."""

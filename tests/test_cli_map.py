@@ -104,27 +104,28 @@ def test_show_with_a_damaged_store_names_the_file(tmp_path, capsys):
     assert str(state / DB_NAME) in err and "not an SQLite database" in err
 
 
-def test_show_names_the_best_by_the_configured_strategy(tmp_path, capsys):
+def test_show_names_the_best_by_the_strategy_the_store_learned_with(tmp_path, capsys):
     """At a node where 0 won its only duel and 1 won 8 of 10, fitness names 0 (1.0 > 0.8)
-    and Thompson's posterior mean names 1 (9/12 > 2/3): the grid shows what the robot with
-    that config would perform there."""
-    state = tmp_path / "robot"
-    with make_store(state) as memory:
-        memory.record_interaction((1, 1), (0, 3), 0, source="sim", strategy="thompson")
-        for i in range(10):
-            memory.record_interaction(
-                (1, 1), (1, 2), 1 if i < 8 else 2, source="sim", strategy="thompson"
-            )
-        cm = memory.map
-        thompson = make_strategy(LearningConfig(strategy="thompson"))
-        robot_pick = thompson.best(cm.wins[1, 1], cm.votes[1, 1])
+    and Thompson's posterior mean names 1 (9/12 > 2/3): the grid shows what the robot that
+    learned the map performs there, whatever the default config's strategy is."""
     picks = {}
-    for name in ("thompson", "paper"):
-        config = tmp_path / f"{name}.toml"
-        config.write_text(f'[learning]\nstrategy = "{name}"\n')
+    for recorded in ("thompson", "paper", "someone-elses"):
+        state = tmp_path / recorded
+        with make_store(state) as memory:
+            memory.record_interaction((1, 1), (0, 3), 0, source="sim", strategy=recorded)
+            for i in range(10):
+                winner = 1 if i < 8 else 2
+                memory.record_interaction((1, 1), (1, 2), winner, source="sim", strategy=recorded)
+            cm = memory.map
+            thompson = make_strategy(LearningConfig(strategy="thompson"))
+            assert thompson.best(cm.wins[1, 1], cm.votes[1, 1]) == 1
+        config = tmp_path / "paper.toml"
+        config.write_text('[learning]\nstrategy = "paper"\n')
         assert main(["map", "show", "--state", str(state), "--config", str(config)]) == 0
         lines = capsys.readouterr().out.splitlines()
-        assert any(line.startswith("best behaviour per node, by the ") for line in lines)
-        picks[name] = grid_after(lines, "best behaviour per node", rows=3)[1][1]
-    assert picks == {"thompson": str(robot_pick), "paper": "0"}
-    assert robot_pick == 1
+        header = next(line for line in lines if line.startswith("best behaviour per node"))
+        picks[recorded] = (header.split(", by ")[1].split(" (")[0], grid_after(lines, header, 3))
+    assert picks["thompson"][0] == "the thompson strategy" and picks["thompson"][1][1][1] == "1"
+    assert picks["paper"][0] == "the paper strategy" and picks["paper"][1][1][1] == "0"
+    # a strategy this version does not know: the config's names the best
+    assert picks["someone-elses"][0] == "the paper strategy"

@@ -97,24 +97,27 @@ def test_captions_describe_the_stores_own_map_and_draw_no_paper_markers(tmp_path
     assert "diamonds" not in text  # a robot's store report has no paper values to mark
 
 
-def test_the_picks_are_named_by_the_configured_strategy(state, tmp_path):
-    from app.config import load_config
+def test_the_picks_are_named_by_the_strategy_the_store_learned_with(state, tmp_path):
+    from app.config import LearningConfig
     from app.experiment.summary import room_nodes
     from app.learning import make_strategy
 
     out = tmp_path / "report"
     config = tmp_path / "affecta.toml"
-    config.write_text('[learning]\nstrategy = "thompson"\n')
+    config.write_text('[learning]\nstrategy = "thompson"\n')  # not what the store used
     argv = ["report", "--state", str(state), "--out", str(out), "--config", str(config)]
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["picks_by"] == "thompson"
-    rule = make_strategy(load_config(config).learning).best
     with Store.open(store_path(state), create=False, readonly=True) as store:
+        recorded = {i.strategy for i in store.interactions()}
         cm = store.latest_map()
         nodes = room_nodes(store, cm, validation=True)["4x4"]
+    assert recorded == {"uniform"} and s["picks_by"] == "uniform"
+    rule = make_strategy(LearningConfig(strategy="uniform")).best
     expected = [rule(cm.wins[r, c], cm.votes[r, c]) for r, c in nodes.elements()]
     assert s["validation"]["4x4"]["attempt_picks"] == expected
+    text = (out / "report.md").read_text()
+    assert "named by the `uniform` strategy's rule" in text
 
 
 def _files(out):

@@ -14,6 +14,8 @@ import pytest
 from test_web_server import make_store
 
 from app.clock import VirtualClock
+from app.config import LearningConfig
+from app.learning import make_strategy
 from app.store import Store
 
 
@@ -23,7 +25,9 @@ def test_serve_shows_a_stored_run_and_takes_no_votes(tmp_path):
     _nodes, memory = make_store(state / "affecta.db", VirtualClock())
     memory.close()
     with Store.open(state / "affecta.db", readonly=True) as store:
-        expected_best = store.latest_map().best_behavior_map().tolist()
+        # the store's interactions name no known strategy: the default config's names the best
+        default = make_strategy(LearningConfig())
+        expected_best = store.latest_map().best_behavior_map(default.best).tolist()
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "serve", "--state", str(state), "--port", "0"],
         stdout=subprocess.PIPE,

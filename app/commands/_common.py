@@ -4,12 +4,17 @@ while a command starts the robot."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import threading
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.config import Config, load_config
+
+if TYPE_CHECKING:
+    from app.learning import Strategy
+    from app.store import Store
 
 log = logging.getLogger(__name__)
 
@@ -17,6 +22,29 @@ log = logging.getLogger(__name__)
 def config_from_args(args: argparse.Namespace) -> Config:
     """The effective config: ``--config``, else ``$AFFECTA_CONFIG``, else the defaults."""
     return load_config(getattr(args, "config", None))
+
+
+def strategy_for_store(store: Store, config: Config) -> Strategy:
+    """The strategy that names a stored map's best behaviours (``map show``, ``report``,
+    ``serve``): the one the store's latest interaction recorded, since that is what the robot
+    that learned the map chose and performs by (an experiment's store is ``paper``'s, whatever
+    the default config says); the config's when the store has no interaction yet or names a
+    strategy this version does not know. The prior and the paper strategy's parameters are the
+    config's either way."""
+    from app.learning import STRATEGIES, make_strategy
+
+    recorded = store.last_strategy()
+    name = config.learning.strategy
+    if recorded in STRATEGIES:
+        name = recorded
+    elif recorded is not None:
+        log.warning(
+            "the store's interactions name strategy %r, which this version does not know; "
+            "naming the best behaviours by the config's %r",
+            recorded,
+            name,
+        )
+    return make_strategy(dataclasses.replace(config.learning, strategy=name))
 
 
 class StartupSignals:

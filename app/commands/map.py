@@ -12,7 +12,7 @@ import math
 from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.commands._common import config_from_args
+from app.commands._common import config_from_args, strategy_for_store
 from app.commands._map_extend import register_extend
 from app.store import Store, StoreError, resolve_state_dir, store_path
 
@@ -35,8 +35,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from app.learning import make_strategy
-
     config = config_from_args(args)
     try:
         state_dir = resolve_state_dir(args.state, config.store.state_dir, create=False)
@@ -51,9 +49,9 @@ def _show(args: argparse.Namespace) -> int:
                 raise UserError(f"the store {path} holds no map yet")
             cm = store.latest_map()
             totals = store.totals()
+            strategy = strategy_for_store(store, config)
     except StoreError as exc:
         raise UserError(str(exc)) from None
-    strategy = make_strategy(config.learning)
     print(render_map(cm, totals, source=str(path), strategy=strategy), end="")
     return 0
 

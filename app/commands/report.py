@@ -5,8 +5,9 @@ best behaviour per node), the per-room vote table and ``summary.json`` from its 
 rooms are the labels the store recorded (``[robot.sim] room`` in simulation, the ``room``
 the robot was run with otherwise). Observers of a validation study are not in the store:
 ``--validation K/N`` adds the exact one-sided binomial test of K of N preferring the robot.
-A node's best behaviour (Figure 4, the validation picks) is named by the learning strategy of
-``--config``, as the robot names the behaviour it performs there.
+A node's best behaviour (Figure 4, the validation picks) is named by the learning strategy the
+store's interactions recorded (else ``--config``'s), as the robot names the behaviour it
+performs there.
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ import sys
 from pathlib import Path
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.commands._common import config_from_args
-from app.store import StoreError, resolve_state_dir, store_path
+from app.commands._common import config_from_args, strategy_for_store
+from app.store import Store, StoreError, resolve_state_dir, store_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,12 +53,9 @@ def parse_validation(text: str) -> tuple[int, int]:
 
 def _report(args: argparse.Namespace) -> int:
     from app.experiment.report import REPORT_FILE, write_store_report
-    from app.learning import make_strategy
 
     votes = parse_validation(args.validation) if args.validation is not None else None
     config = config_from_args(args)
-    # The configured strategy names each node's best, as the robot does when it performs.
-    strategy = make_strategy(config.learning)
     try:
         state = resolve_state_dir(args.state, config.store.state_dir, create=False)
     except StoreError as exc:
@@ -65,6 +63,9 @@ def _report(args: argparse.Namespace) -> int:
     if not store_path(state).exists():
         raise UserError(f"{state}: no store here (run the robot or `affecta simulate` first)")
     try:
+        # the strategy that chose the store's pairs names each node's best, as the robot does
+        with Store.open(store_path(state), create=False, readonly=True) as store:
+            strategy = strategy_for_store(store, config)
         summary = write_store_report(state, args.out, validation_votes=votes, strategy=strategy)
     except (StoreError, ValueError) as exc:
         raise UserError(str(exc)) from None

@@ -13,7 +13,7 @@ import dataclasses
 import threading
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.commands._common import config_from_args
+from app.commands._common import config_from_args, strategy_for_store
 from app.store import Store, StoreError, resolve_state_dir, store_path
 
 
@@ -33,7 +33,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _serve(args: argparse.Namespace) -> int:
     from app.clock import MonotonicClock
     from app.events import EventHub
-    from app.learning import make_strategy
     from app.web import WebServer
 
     config = config_from_args(args)
@@ -54,7 +53,8 @@ def _serve(args: argparse.Namespace) -> int:
     if not path.is_file():
         raise UserError(f"no store in {state_dir} (run affecta simulate --state {state_dir} first)")
     try:
-        Store.open(path, create=False, readonly=True).close()
+        with Store.open(path, create=False, readonly=True) as store:
+            strategy = strategy_for_store(store, config)  # what the stored robot performed by
     except StoreError as exc:
         raise UserError(str(exc)) from None
     server = WebServer(
@@ -63,7 +63,7 @@ def _serve(args: argparse.Namespace) -> int:
         config=web,
         store_path=path,
         clock=MonotonicClock(),
-        best_rule=make_strategy(config.learning).best,  # as the robot with this config names it
+        best_rule=strategy.best,
     )
     try:
         urls = server.start()
