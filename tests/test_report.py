@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import matplotlib.image as mpimg
 import pytest
@@ -167,3 +170,68 @@ def test_a_report_that_fails_keeps_the_previous_one_whole(state, tmp_path, monke
     assert "No space left on device" in capsys.readouterr().err
     assert _files(out) == before
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["notes"]
+
+
+def test_a_target_that_is_not_a_file_is_refused_before_anything_changes(state, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 0
+    (out / "summary.json").unlink()
+    (out / "summary.json").mkdir()
+    before = _files(out)
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 2
+    assert "summary.json: exists and is not a file" in capsys.readouterr().err
+    assert _files(out) == before
+
+
+def test_a_failure_while_moving_the_new_report_in_puts_the_previous_one_back(tmp_path, monkeypatch):
+    from app.experiment import outdir
+
+    out = tmp_path / "out"
+    out.mkdir()
+    names = ("a.png", "b.png", "report.md")
+    for name in names:
+        (out / name).write_text(f"old {name}")
+    real = os.replace
+    calls = []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if len(calls) == 5:  # three moved aside, one new moved in, then the disk fails
+            raise OSError(5, "Input/output error")
+        real(src, dst)
+
+    monkeypatch.setattr(outdir.os, "replace", flaky)
+    with (
+        pytest.raises(OSError, match="Input/output error"),
+        outdir.staged_report(out, names) as stage,
+    ):
+        for name in names:
+            (stage / name).write_text(f"new {name}")
+    assert {n: (out / n).read_text() for n in names} == {n: f"old {n}" for n in names}
+    assert not list(out.glob(".report-*"))
+
+
+def test_a_killed_reports_stage_is_cleared_and_what_it_held_put_back(tmp_path):
+    from app.experiment import outdir
+
+    gone = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    dead_pid = int(gone.stdout)
+    out = tmp_path / "out"
+    abandoned = out / f".report-{dead_pid}-x1" / ".previous"
+    abandoned.mkdir(parents=True)
+    (abandoned / "report.md").write_text("the previous report")  # killed mid-swap
+    (out / "a.png").write_text("old a")
+    live = (
+        out / f".report-{__import__('os').getpid()}-x2"
+    )  # another report of this process: not touched
+    live.mkdir()
+    with outdir.staged_report(out, ("a.png", "report.md")) as stage:
+        assert (out / "report.md").read_text() == "the previous report"
+        assert not (out / f".report-{dead_pid}-x1").exists() and live.is_dir()
+        (stage / "a.png").write_text("new a")
+    assert (out / "a.png").read_text() == "new a" and not (out / "report.md").exists()
