@@ -207,3 +207,18 @@ def test_one_job_per_seed_runs_only_the_strategies_not_yet_on_disk(tmp_path, mon
         "thompson-2.json",
     }
     assert [s["strategy"] for s in runs["thompson"]] == ["thompson", "thompson"]
+
+
+def test_few_seeds_on_many_workers_run_one_job_per_run_instead():
+    """One seed of two strategies on two cores: two parallel runs beat one shared job."""
+    from app.experiment.repeats import plan_jobs
+
+    def seeds(n):
+        return [(("paper", "thompson"), s, {}, "out", None) for s in range(n)]
+
+    one = plan_jobs(seeds(1), workers=2)
+    assert sorted(job[0] for job in one) == [("paper",), ("thompson",)]
+    assert plan_jobs(seeds(100), workers=2) == seeds(100)  # the shared phase one pays
+    assert plan_jobs(seeds(2), workers=2) == seeds(2)  # each worker one seed
+    assert plan_jobs(seeds(3), workers=1) == seeds(3)  # one worker: sharing is free
+    assert plan_jobs([], workers=2) == []

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import multiprocessing
 import os
 import tempfile
@@ -106,6 +107,36 @@ def one_run(job: Job) -> list[dict[str, Any]]:
     return summaries
 
 
+#: The share of a run's ticks spent in phase one (exploring both rooms), which the strategies
+#: of one seed share: 15.6% of the simulated time over the 200 runs of the 100-seed repeat.
+PHASE_ONE_SHARE = 0.156
+
+
+def plan_jobs(jobs: list[Job], workers: int) -> list[Job]:
+    """``jobs`` (one per seed, its strategies sharing phase one), or one job per run where
+    that finishes sooner on ``workers`` processes.
+
+    A seed's job runs its strategies one after the other, which saves the shared phase one
+    but leaves workers idle when there are few seeds (one seed of two strategies on two cores
+    would take almost twice as long as two jobs of one). The plan with the smaller estimated
+    finishing time, in runs, wins: ``ceil(seeds / workers)`` jobs of ``k - (k - 1) *``
+    :data:`PHASE_ONE_SHARE` runs each, against ``ceil(runs / workers)`` single runs.
+    """
+    if not jobs:
+        return jobs
+    runs = sum(len(job[0]) for job in jobs)
+    widest = max(len(job[0]) for job in jobs)
+    shared = math.ceil(len(jobs) / workers) * (widest - (widest - 1) * PHASE_ONE_SHARE)
+    single = math.ceil(runs / workers)
+    if shared <= single:
+        return jobs
+    return [
+        ((strategy,), seed, fields, out, base)
+        for strategies, seed, fields, out, base in jobs
+        for strategy in strategies
+    ]
+
+
 def run_repeats(
     strategies: Sequence[str],
     seeds: Sequence[int],
@@ -150,7 +181,9 @@ def run_repeats(
     total = len(strategies) * len(seeds)
     if results:
         log.info("repeats: %d of %d runs already in %s", len(results), total, out / "runs")
-    jobs = min(jobs or os.cpu_count() or 1, max(1, len(todo)))
+    workers = jobs or os.cpu_count() or 1
+    todo = plan_jobs(todo, workers)
+    jobs = min(workers, max(1, len(todo)))
     if todo:
         if jobs == 1:
             finished = map(one_run, todo)
