@@ -16,9 +16,9 @@ preference rate with 95% Student t intervals.
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
-import math
 import multiprocessing
 import os
 import tempfile
@@ -117,24 +117,28 @@ def plan_jobs(jobs: list[Job], workers: int) -> list[Job]:
     that finishes sooner on ``workers`` processes.
 
     A seed's job runs its strategies one after the other, which saves the shared phase one
-    but leaves workers idle when there are few seeds (one seed of two strategies on two cores
-    would take almost twice as long as two jobs of one). The plan with the smaller estimated
-    finishing time, in runs, wins: ``ceil(seeds / workers)`` jobs of ``k - (k - 1) *``
-    :data:`PHASE_ONE_SHARE` runs each, against ``ceil(runs / workers)`` single runs.
+    but can leave workers idle when there are few seeds (one seed of two strategies on two
+    cores would take almost twice as long as two jobs of one). The plan whose jobs, handed
+    out in order to the first free worker as the pool does, finish first wins: a job of
+    ``k`` strategies counts ``k - (k - 1) *`` :data:`PHASE_ONE_SHARE` runs.
     """
-    if not jobs:
-        return jobs
-    runs = sum(len(job[0]) for job in jobs)
-    widest = max(len(job[0]) for job in jobs)
-    shared = math.ceil(len(jobs) / workers) * (widest - (widest - 1) * PHASE_ONE_SHARE)
-    single = math.ceil(runs / workers)
-    if shared <= single:
+    shared = [len(job[0]) - (len(job[0]) - 1) * PHASE_ONE_SHARE for job in jobs]
+    single = [1.0] * sum(len(job[0]) for job in jobs)
+    if _finishing_time(shared, workers) <= _finishing_time(single, workers):
         return jobs
     return [
         ((strategy,), seed, fields, out, base)
         for strategies, seed, fields, out, base in jobs
         for strategy in strategies
     ]
+
+
+def _finishing_time(costs: list[float], workers: int) -> float:
+    """When the last of ``costs`` ends, each started in turn on the first free worker."""
+    free = [0.0] * max(1, workers)
+    for cost in costs:
+        heapq.heapreplace(free, free[0] + cost)
+    return max(free)
 
 
 def run_repeats(
