@@ -512,6 +512,43 @@ def test_the_face_reconnects_after_the_server_restarts(driver, robot, tmp_path):
         again.stop()
 
 
+def test_a_refused_page_backs_off_instead_of_asking_twice_a_second(driver, tmp_path):
+    """A full server refuses the stream (503/429 with Retry-After, which a page cannot read):
+    the page must wait longer and longer between attempts, and get in once a slot frees."""
+    import itertools
+    import time
+
+    from test_web_server import hang_up, open_events
+
+    robot = Robot(tmp_path, max_streams=1)
+    try:
+        asked: list[float] = []
+        server_open = robot.server._open_stream
+
+        def counting(client: str) -> Any:
+            asked.append(time.monotonic())
+            return server_open(client)
+
+        robot.server._open_stream = counting  # type: ignore[method-assign]
+        taken = open_events(robot.server.port)  # another page holds the only slot
+        assert taken[0] == 200
+        asked.clear()
+        driver.get(robot.server.url + "/face")
+        time.sleep(6.0)
+        # 1, 2, 4 s apart: a handful in 6 s, where a retry every 0.5 s would be a dozen
+        assert 2 <= len(asked) <= 5, [round(t - asked[0], 1) for t in asked]
+        gaps = [b - a for a, b in itertools.pairwise(asked)]
+        assert all(later >= earlier for earlier, later in itertools.pairwise(gaps))
+        hang_up(taken[3])
+        wait_for(
+            "the page to take the freed slot",
+            lambda: js(driver, "return document.body.dataset.connection") == "live",
+            timeout=20,
+        )
+    finally:
+        robot.close()
+
+
 def test_the_face_moves_more_at_higher_intensity():
     """Without reduced motion the face bobs; intensity 3 moves it much more than 0."""
     browser_or_skip()

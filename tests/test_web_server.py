@@ -617,6 +617,34 @@ def test_one_device_cannot_take_every_stream_and_a_closed_page_frees_its_slot(hu
         wait_until("every slot to be freed", lambda: server.stream_count == 0)
 
 
+def test_a_client_that_only_stops_sending_keeps_its_stream(hub, votebox, clock):
+    """``nc -N`` and some proxies shut their sending side after the request and go on
+    reading: the hang-up check must not take that for a closed page."""
+    with make_server(hub, votebox, clock) as server:
+        sock = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        try:
+            host = f"127.0.0.1:{server.port}".encode()
+            sock.sendall(b"GET /events HTTP/1.1\r\nHost: " + host + b"\r\n\r\n")
+            sock.shutdown(socket.SHUT_WR)
+
+            def read_until(text: bytes) -> bytes:
+                got = b""
+                while text not in got:
+                    data = sock.recv(4096)
+                    assert data, f"the server closed the stream; it sent {got[:200]!r}"
+                    got += data
+                return got
+
+            assert read_until(b"retry: 1000").startswith(b"HTTP/1.0 200")
+            time.sleep(1.5)  # three hang-up checks
+            assert server.stream_count == 1
+            hub.publish("note", clock.now(), text="still here")
+            read_until(b"still here")
+        finally:
+            sock.close()
+        wait_until("the closed stream's slot to be freed", lambda: server.stream_count == 0)
+
+
 class PhonesOnLoopback(WebServer):
     """Counts 127.0.0.2 and up as other machines: they stand for phones on the Wi-Fi (one
     machine has one network address, and may have none)."""

@@ -671,13 +671,21 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self.wfile.flush()
             heartbeat = app.config.heartbeat_s
             last_write = next_check = time.monotonic()
+            done_sending = False  # the peer shut its side: closed, or only half (nc -N)
             while not app._stopping.is_set():
                 now = time.monotonic()
                 if now >= next_check:
                     next_check = now + HANGUP_POLL_S
-                    if hung_up(self.connection):  # free the slot now, not a heartbeat later
-                        log.debug("event stream to %s: the page hung up", self.address_string())
-                        break
+                    if done_sending or hung_up(self.connection):
+                        # Nothing more to read can mean a closed page or a client that only
+                        # stopped sending: a ping tells them apart. To a closed socket the
+                        # first write still succeeds and draws a reset, so the next one fails
+                        # and frees the slot within a poll or two; a half-closed client that
+                        # still reads keeps its stream.
+                        done_sending = True
+                        self.wfile.write(b"event: ping\ndata: {}\n\n")
+                        self.wfile.flush()
+                        last_write = now
                 wait = min(next_check, last_write + heartbeat) - now
                 event = sub.get(timeout=max(0.0, wait))
                 if event is None:

@@ -59,14 +59,17 @@ const Affecta = (() => {
   }
 
   // Follow the robot. EventSource retries a dropped connection by itself, but gives up for
-  // good on an HTTP error (a restarting server can answer 503), and never notices a link that
-  // died silently; so a watchdog replaces the stream when it closed or went quiet for three
-  // heartbeats. The server sends the latest event of each kind first, so a new stream catches
-  // up at once.
+  // good on an HTTP error (a restarting server can answer 503, a full one 429 or 503 with
+  // Retry-After), and never notices a link that died silently; so a watchdog replaces the
+  // stream when it closed or went quiet for three heartbeats, waiting 1, 2, 4 ... up to 15 s
+  // between attempts that fail (a page cannot read Retry-After, and a refused page must not
+  // ask twice a second). The server sends the latest event of each kind first, so a new
+  // stream catches up at once.
   function follow(onEvent, onStatus) {
     let source = null;
     let lastSeen = Date.now();
     let attempts = 0;
+    let retryAt = 0;
 
     function open() {
       if (source) source.close();
@@ -87,10 +90,14 @@ const Affecta = (() => {
     }
 
     setInterval(() => {
-      const quiet = Date.now() - lastSeen > 3000 * heartbeatS + 1000;
-      if (source.readyState === EventSource.CLOSED || quiet) {
+      const now = Date.now();
+      const closed = source.readyState === EventSource.CLOSED;
+      const quiet = now - lastSeen > 3000 * heartbeatS + 1000;
+      if ((closed || quiet) && now >= retryAt) {
         attempts += 1;
-        lastSeen = Date.now() + Math.min(10000, 500 * attempts);
+        const wait = Math.min(15000, 1000 * 2 ** (attempts - 1));
+        retryAt = now + wait;
+        lastSeen = now + wait;  // (a new stream gets that long before it counts as quiet)
         open();
       }
     }, 500);
