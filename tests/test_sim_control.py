@@ -57,6 +57,8 @@ def test_lifting_a_wheel_and_a_cliff_show_in_the_sensors_and_stop_the_robot():
     assert control.handle("drop left off", clock.now()) == "ok drop left off"
     assert control.handle("cliff front_right on", clock.now()) == "ok cliff front_right on"
     assert sensor(sim, 11) == bytes([1])  # packet 11: cliff front right
+    status = json.loads(control.handle("status", clock.now()).removeprefix("ok "))
+    assert status["cliffs"] == ["front_right"] and status["wheel_drops"] == []
 
 
 def test_status_pause_and_place():
@@ -68,6 +70,9 @@ def test_status_pause_and_place():
     assert control.handle("pause 2", clock.now()) == "ok pause 2"
     sim.receive(oi.sensors(35))
     assert sim.read() == b""  # a paused robot answers nothing
+    control.handle("press hour", clock.now())
+    status = json.loads(control.handle("status", clock.now()).removeprefix("ok "))
+    assert status["paused_s"] == 2.0 and status["buttons"] == 1 << oi.Buttons._fields.index("hour")
 
 
 @pytest.mark.parametrize(
@@ -77,7 +82,8 @@ def test_status_pause_and_place():
         ("jump", "unknown action 'jump'"),
         ("press", "write: press BUTTON"),
         ("press power", "unknown button 'power'; the buttons are clean, spot"),
-        ("press clean 0", "a press lasts > 0 seconds"),
+        ("press clean 0", "a press lasts at least 0.1 s"),
+        ("press clean 1e-300", "a press lasts at least 0.1 s"),
         ("press clean soon", "'soon' is not a number"),
         ("drop middle on", "drop: wheel must be one of"),
         ("cliff left maybe", "write: cliff SENSOR on|off"),

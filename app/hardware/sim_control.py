@@ -29,6 +29,8 @@ from app.hardware.sim_roomba import SimRoomba
 #: How long ``press`` holds a button unless told: about a person's press (the driver's stream
 #: sees it in some twenty 15 ms frames, a polled driver in a few 100 ms polls).
 DEFAULT_PRESS_S = 0.3
+#: The shortest press: a polled driver reads the buttons every 100 ms and could miss less.
+MIN_PRESS_S = 0.1
 
 _BUTTON_BITS = {name: 1 << i for i, name in enumerate(oi.Buttons._fields)}
 _ON_OFF = {"on": True, "off": False}
@@ -107,8 +109,11 @@ class SimControl:
                 f"unknown button {unknown[0]!r}; the buttons are {', '.join(_BUTTON_BITS)}"
             )
         seconds = _number(args[1], "press BUTTON [SECONDS]") if len(args) == 2 else DEFAULT_PRESS_S
-        if seconds <= 0:
-            raise ControlError(f"a press lasts > 0 seconds, not {seconds:g}")
+        if seconds < MIN_PRESS_S:
+            raise ControlError(
+                f"a press lasts at least {MIN_PRESS_S:g} s (the driver reads the buttons every "
+                f"100 ms when it polls), not {seconds:g}"
+            )
         bits = 0
         for name in names:
             bits |= _BUTTON_BITS[name]
@@ -133,4 +138,4 @@ def _number(text: str, usage: str) -> float:
     return value
 
 
-__all__ = ["DEFAULT_PRESS_S", "ControlError", "SimControl"]
+__all__ = ["DEFAULT_PRESS_S", "MIN_PRESS_S", "ControlError", "SimControl"]

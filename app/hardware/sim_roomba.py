@@ -547,6 +547,10 @@ class SimRoomba:
                 "last_opcode": self.command_log[-1].opcode if self.command_log else None,
                 "connected": self.connected,
                 "battery_mah": round(self.battery_charge_mah, 1),
+                "buttons": self.buttons,
+                "cliffs": sorted(name for name, present in self.cliffs.items() if present),
+                "wheel_drops": sorted(name for name, down in self.wheel_drops.items() if down),
+                "paused_s": round(max(0.0, self._pause_until - now), 3),
             }
 
     # --- time and physics --------------------------------------------------------------
