@@ -63,6 +63,9 @@ def _robot(status: Path) -> dict:
 
 
 def _wait_for(status: Path, what, timeout_s: float = 5.0) -> dict:
+    """The robot's state once ``what`` holds, or after ``timeout_s``. (Getting the robot to
+    drive is only the setup, and once, in a full test run on this 2-core machine, it took
+    longer than 5 s; the setup now waits up to 15 s, the stop under test keeps its limit.)"""
     deadline = time.monotonic() + timeout_s
     while True:
         state = _robot(status)
@@ -90,7 +93,7 @@ def test_a_killed_app_leaves_the_robot_stopped_only_with_the_guard(served, guard
     try:
         assert app.stdout is not None
         assert app.stdout.readline().strip() == ("guard armed" if guard else "no guard")
-        driving = _wait_for(status, lambda s: s["wheels_mm_s"] == [150, 150])
+        driving = _wait_for(status, lambda s: s["wheels_mm_s"] == [150, 150], timeout_s=15.0)
         assert driving["wheels_mm_s"] == [150, 150] and driving["mode"] == oi.MODE_SAFE
         os.kill(app.pid, signal.SIGKILL)
         app.wait(timeout=10)
