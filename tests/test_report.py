@@ -66,16 +66,22 @@ def test_an_out_that_cannot_be_a_directory_is_one_clear_line(state, tmp_path, wh
     assert blocker.read_text() == "a user's file"
 
 
-def test_the_summary_line_of_a_room_without_votes_says_so(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def explored(tmp_path_factory):
+    """A store of two simulated minutes of exploring: a map, and no vote yet."""
     from tree_fixtures import open_runtime
 
-    state = tmp_path / "state"
+    state = tmp_path_factory.mktemp("explored") / "state"
     rt = open_runtime(state, "explore", people=0)
     try:
         rt.run(seconds=120)
     finally:
         rt.close()
-    assert main(["report", "--state", str(state), "--out", str(tmp_path / "out")]) == 0
+    return state
+
+
+def test_the_summary_line_of_a_room_without_votes_says_so(explored, tmp_path, capsys):
+    assert main(["report", "--state", str(explored), "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert "room 2x3: no votes yet (0 votes)" in out and "None" not in out
 
@@ -127,18 +133,10 @@ def _files(out):
     return {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
 
 
-def test_a_new_report_leaves_no_figure_of_the_previous_one(state, tmp_path):
-    from tree_fixtures import open_runtime
-
+def test_a_new_report_leaves_no_figure_of_the_previous_one(state, explored, tmp_path):
     out = tmp_path / "out"
     assert main(["report", "--state", str(state), "--out", str(out)]) == 0
     assert (out / "fitness.png").is_file()
-    explored = tmp_path / "explored"
-    rt = open_runtime(explored, "explore", people=0)
-    try:
-        rt.run(seconds=120)
-    finally:
-        rt.close()
     assert main(["report", "--state", str(explored), "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert "fitness" not in s["figures"]  # no votes: no fitness figure ...
@@ -146,17 +144,12 @@ def test_a_new_report_leaves_no_figure_of_the_previous_one(state, tmp_path):
     assert set(_files(out)) == {"summary.json", "report.md", *s["figures"].values()}
 
 
-def test_a_report_that_fails_keeps_the_previous_one_whole(state, tmp_path, monkeypatch, capsys):
-    from tree_fixtures import open_runtime
-
+def test_a_report_that_fails_keeps_the_previous_one_whole(
+    state, explored, tmp_path, monkeypatch, capsys
+):
     from app.experiment import figures
 
-    other = tmp_path / "other"  # another store: its figures differ from the first report's
-    rt = open_runtime(other, "explore", people=0)
-    try:
-        rt.run(seconds=120)
-    finally:
-        rt.close()
+    other = explored  # another store: its figures differ from the first report's
     out = tmp_path / "out"
     (out / "notes").mkdir(parents=True)  # the user's own things in --out are not touched
     assert main(["report", "--state", str(state), "--out", str(out)]) == 0
