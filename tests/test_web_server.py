@@ -435,6 +435,37 @@ def test_the_map_names_each_nodes_best_by_the_robots_strategy(tmp_path, hub, vot
     memory.close()
 
 
+def test_a_served_store_is_mapped_by_the_strategy_it_records_now(tmp_path, hub, votebox, clock):
+    """``affecta serve`` watches a robot that may change strategy while it runs: each map
+    request names the best by the strategy of the store's latest interaction."""
+    from app.commands._common import strategy_for_store
+    from app.config import Config
+    from app.learning import ThompsonStrategy, empirical_best
+
+    path = tmp_path / "affecta.db"
+    nodes, memory = make_store(path, clock)
+    node = nodes[1]
+    memory.record_interaction(node, (0, 3), 0, source="sim", strategy="thompson", room="hall")
+    for i in range(10):
+        memory.record_interaction(
+            node, (1, 2), 1 if i < 9 else 2, source="sim", strategy="thompson"
+        )
+    config = Config()
+    kw: dict[str, Any] = {"best_rule_for": lambda store: strategy_for_store(store, config).best}
+    server = WebServer(hub, votebox, config=WebConfig(port=0), store_path=path, clock=clock, **kw)
+    with server:
+        client = Client(server)
+        _, _, data = client.request("GET", "/api/map")
+        assert data["best"] == memory.map.best_behavior_map(ThompsonStrategy().best).tolist()
+        memory.record_interaction(node, (0, 1), 0, source="sim", strategy="paper", room="hall")
+        _, _, data = client.request("GET", "/api/map")
+        assert data["best"] == memory.map.best_behavior_map(empirical_best).tolist()
+        assert memory.map.best_behavior_map(empirical_best).tolist() != (
+            memory.map.best_behavior_map(ThompsonStrategy().best).tolist()
+        )  # (the two rules do differ on this map)
+    memory.close()
+
+
 def test_the_api_says_when_there_is_no_store_or_no_map(tmp_path, hub, votebox, clock):
     with make_server(hub, votebox, clock) as server:
         status, _, data = Client(server).request("GET", "/api/map")

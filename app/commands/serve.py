@@ -53,8 +53,7 @@ def _serve(args: argparse.Namespace) -> int:
     if not path.is_file():
         raise UserError(f"no store in {state_dir} (run affecta simulate --state {state_dir} first)")
     try:
-        with Store.open(path, create=False, readonly=True) as store:
-            strategy = strategy_for_store(store, config)  # what the stored robot performed by
+        Store.open(path, create=False, readonly=True).close()
     except StoreError as exc:
         raise UserError(str(exc)) from None
     server = WebServer(
@@ -63,7 +62,9 @@ def _serve(args: argparse.Namespace) -> int:
         config=web,
         store_path=path,
         clock=MonotonicClock(),
-        best_rule=strategy.best,
+        # what the stored robot performs by, looked up at each request: it may change while
+        # the robot runs (serve is how another machine watches it)
+        best_rule_for=lambda store: strategy_for_store(store, config).best,
     )
     try:
         urls = server.start()

@@ -14,7 +14,7 @@ import json
 import logging
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -79,9 +79,17 @@ class StoreReader:
     opening is retried on each request until it succeeds.
     """
 
-    def __init__(self, path: Path | None, *, best_rule: BestRule | None = None) -> None:
+    def __init__(
+        self,
+        path: Path | None,
+        *,
+        best_rule: BestRule | None = None,
+        best_rule_for: Callable[[Store], BestRule] | None = None,
+    ) -> None:
         self._path = path
         self._best_rule = best_rule
+        # (a stored run's strategy can change while it is served: asked for each map)
+        self._best_rule_for = best_rule_for
         self._store: Store | None = None
         self._lock = threading.Lock()
 
@@ -102,7 +110,8 @@ class StoreReader:
         store = self._open()
         if store is None or not store.has_map():
             return None
-        return map_data(store.latest_map(), self._best_rule)
+        rule = self._best_rule if self._best_rule_for is None else self._best_rule_for(store)
+        return map_data(store.latest_map(), rule)
 
     def votes(self) -> dict[str, Any] | None:
         """``/api/votes``: per room and behaviour the times shown, votes and wins; totals."""

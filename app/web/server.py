@@ -30,7 +30,7 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ from app.clock import Clock, MonotonicClock
 from app.config import WebConfig, is_loopback_host
 from app.events import Event, EventHub, Subscription
 from app.learning import BestRule
+from app.store import Store
 from app.votes import CHOICES, VoteBox, VoteRefused
 from app.web.api import StoreReader, to_json
 from app.web.clockrate import ClockRate
@@ -161,7 +162,8 @@ class WebServer:
     votes and measurements. ``clock`` is the robot's clock: votes are timed with it, against the
     question's deadline, and its rate against real time is measured (:attr:`clock_rate`) so the
     pages count a question's time down at the simulation's pace. ``best_rule`` names a node's
-    best behaviour on the map page: the robot's strategy's (see :func:`~app.web.api.map_data`).
+    best behaviour on the map page: the robot's strategy's (see :func:`~app.web.api.map_data`);
+    ``best_rule_for(store)``, for a stored run, looks it up in the store at each request.
     """
 
     def __init__(
@@ -174,13 +176,16 @@ class WebServer:
         clock: Clock,
         gate_clock: Clock | None = None,
         best_rule: BestRule | None = None,
+        best_rule_for: Callable[[Store], BestRule] | None = None,
     ) -> None:
         self.hub = hub
         self.votebox = votebox
         self.config = config
         self.clock = clock
         self.reader = StoreReader(
-            None if store_path is None else Path(store_path), best_rule=best_rule
+            None if store_path is None else Path(store_path),
+            best_rule=best_rule,
+            best_rule_for=best_rule_for,
         )
         token = (config.token or new_pairing_token()) if config.token_required else None
         # the wrong-token limit is per real minute (``gate_clock``, for tests): a simulation's
