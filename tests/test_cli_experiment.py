@@ -93,3 +93,17 @@ def test_an_out_that_is_a_file_is_refused_before_the_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--out" in err and "exists and is not a directory" in err and "Traceback" not in err
     assert taken.read_text() == "a user's file"
+
+
+@pytest.mark.parametrize("repeats", [None, "2"])
+def test_a_report_name_taken_by_a_directory_is_refused_before_the_run(repeats, tmp_path, capsys):
+    out = tmp_path / "out"
+    (out / "report.md").mkdir(parents=True)
+    argv = ["experiment", "--quick", "--out", str(out)]
+    if repeats is not None:
+        argv += ["--repeats", repeats, "--jobs", "1"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "report.md: exists and is not a file" in err and "Traceback" not in err
+    assert not (out / "state").exists()  # nothing ran, so a second try is not refused
+    assert not (out / "runs").exists() or not any((out / "runs").iterdir())

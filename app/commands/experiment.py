@@ -108,12 +108,13 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str) -> int:
 
-    from app.experiment.outdir import output_dir
+    from app.experiment.outdir import check_report_targets, output_dir
     from app.experiment.protocol import ProtocolError, run_protocol
-    from app.experiment.report import REPORT_FILE, write_run
+    from app.experiment.report import REPORT_FILE, REPORT_FILES, write_run
 
     try:
         out = output_dir(args.out)
+        check_report_targets(out, REPORT_FILES)  # (before the run, not after it)
     except ValueError as exc:
         raise UserError(f"--out: {exc}") from None
     state = out / "state"

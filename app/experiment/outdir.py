@@ -44,6 +44,16 @@ STAGE_PREFIX = ".report-"
 PREVIOUS = ".previous"
 
 
+def check_report_targets(out: Path, files: Sequence[str]) -> None:
+    """Refuse (ValueError) a report file name in ``out`` that is taken by something that is
+    not a file; a command calls this before its work, so the refusal does not come after
+    minutes of simulation."""
+    for name in files:
+        target = out / name
+        if (target.exists() or target.is_symlink()) and not target.is_file():
+            raise ValueError(f"{target}: exists and is not a file (the report's {name}); remove it")
+
+
 @contextlib.contextmanager
 def staged_report(out: Path, files: Sequence[str]) -> Iterator[Path]:
     """A fresh directory inside ``out`` to write a report's ``files`` into.
@@ -59,10 +69,7 @@ def staged_report(out: Path, files: Sequence[str]) -> Iterator[Path]:
     putting back any previous file it held that ``out`` lacks. Other things in ``out`` (a
     run's ``state/``, a repeat's ``runs/``) are never touched.
     """
-    for name in files:
-        target = out / name
-        if (target.exists() or target.is_symlink()) and not target.is_file():
-            raise ValueError(f"{target}: exists and is not a file (the report's {name}); remove it")
+    check_report_targets(out, files)
     _clear_abandoned_stages(out, files)
     stage = Path(tempfile.mkdtemp(prefix=f"{STAGE_PREFIX}{os.getpid()}-", dir=out))
     try:
@@ -126,4 +133,4 @@ def _alive(pid: int) -> bool:
     return True
 
 
-__all__ = ["output_dir", "staged_report"]
+__all__ = ["check_report_targets", "output_dir", "staged_report"]

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from app.config import Config, config_to_dict
-from app.experiment.outdir import output_dir
+from app.experiment.outdir import check_report_targets, output_dir
 from app.experiment.protocol import Protocol
 from app.experiment.summary import room_difference
 from app.stats import mean_ci, wilson_interval
@@ -164,6 +164,7 @@ def run_repeats(
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     out = Path(out)
     output_dir(out / "runs")  # (a bad --out fails now, not after every worker's run)
+    check_report_targets(out, ("summary.json", "report.md"))  # (what write_repeats writes)
     protocol = protocol if protocol is not None else Protocol()
     fields = asdict(protocol)
     results: dict[tuple[str, int], dict[str, Any]] = {}

@@ -29,8 +29,9 @@ from app.hardware.sim_roomba import SimRoomba
 #: How long ``press`` holds a button unless told: about a person's press (the driver's stream
 #: sees it in some twenty 15 ms frames, a polled driver in a few 100 ms polls).
 DEFAULT_PRESS_S = 0.3
-#: The shortest press: a polled driver reads the buttons every 100 ms and could miss less.
-MIN_PRESS_S = 0.1
+#: The shortest press: the button voter reads the buttons once a 100 ms tick, so a press of
+#: 0.1 s was missed 3 times in 100 by a reviewer's driver on the pty; 0.15 s never was.
+MIN_PRESS_S = 0.2
 
 _BUTTON_BITS = {name: 1 << i for i, name in enumerate(oi.Buttons._fields)}
 _ON_OFF = {"on": True, "off": False}
@@ -111,8 +112,8 @@ class SimControl:
         seconds = _number(args[1], "press BUTTON [SECONDS]") if len(args) == 2 else DEFAULT_PRESS_S
         if seconds < MIN_PRESS_S:
             raise ControlError(
-                f"a press lasts at least {MIN_PRESS_S:g} s (the driver reads the buttons every "
-                f"100 ms when it polls), not {seconds:g}"
+                f"a press lasts at least {MIN_PRESS_S:g} s (the robot reads its buttons once a "
+                f"100 ms tick, and can miss a shorter one), not {seconds:g}"
             )
         bits = 0
         for name in names:
