@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import matplotlib.image as mpimg
 import pytest
@@ -13,6 +14,8 @@ import pytest
 from app.cli import main
 from app.experiment.protocol import Protocol, run_protocol
 from app.store import Store, store_path
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -204,27 +207,59 @@ def test_a_failure_while_moving_the_new_report_in_puts_the_previous_one_back(tmp
     assert not list(out.glob(".report-*"))
 
 
-def test_a_killed_reports_stage_is_cleared_and_what_it_held_put_back(tmp_path):
+KILLED_MID_SWAP = """
+import os, sys
+from pathlib import Path
+from app.experiment import outdir
+out, kill_at = Path(sys.argv[1]), int(sys.argv[2])
+real, calls = os.replace, []
+def replace(src, dst):
+    calls.append(dst)
+    if len(calls) == kill_at:
+        os._exit(9)  # as a SIGKILL would: no clean-up runs
+    real(src, dst)
+os.replace = replace
+with outdir.staged_report(out, ("a.png", "b.png", "report.md")) as stage:
+    for name in ("a.png", "report.md"):  # (the new report has no b.png)
+        (stage / name).write_text("new " + name)
+"""
+
+
+@pytest.mark.parametrize("kill_at", [1, 2, 3, 4, 5])
+def test_a_report_killed_while_moving_in_is_rolled_back_by_the_next(kill_at, tmp_path):
+    """Killed at each of the swap's moves (three aside, two in), the next report into
+    ``--out`` finds the stage and puts the previous report back whole, before its own."""
     from app.experiment import outdir
 
-    gone = subprocess.run(
-        [sys.executable, "-c", "import os; print(os.getpid())"],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    dead_pid = int(gone.stdout)
     out = tmp_path / "out"
-    abandoned = out / f".report-{dead_pid}-x1" / ".previous"
-    abandoned.mkdir(parents=True)
-    (abandoned / "report.md").write_text("the previous report")  # killed mid-swap
-    (out / "a.png").write_text("old a")
-    live = (
-        out / f".report-{__import__('os').getpid()}-x2"
-    )  # another report of this process: not touched
-    live.mkdir()
-    with outdir.staged_report(out, ("a.png", "report.md")) as stage:
-        assert (out / "report.md").read_text() == "the previous report"
-        assert not (out / f".report-{dead_pid}-x1").exists() and live.is_dir()
-        (stage / "a.png").write_text("new a")
-    assert (out / "a.png").read_text() == "new a" and not (out / "report.md").exists()
+    out.mkdir()
+    old = {name: f"old {name}" for name in ("a.png", "b.png", "report.md")}
+    for name, text in old.items():
+        (out / name).write_text(text)
+    killed = subprocess.run(
+        [sys.executable, "-c", KILLED_MID_SWAP, str(out), str(kill_at)], cwd=ROOT, check=False
+    )
+    assert killed.returncode == 9
+    assert list(out.glob(".report-*"))  # the killed report's stage is left behind
+    with pytest.raises(RuntimeError), outdir.staged_report(out, tuple(old)):
+        assert {n: (out / n).read_text() for n in old} == old  # the previous report, whole
+        raise RuntimeError("this report fails too")
+    assert {n: (out / n).read_text() for n in old} == old
+    assert not list(out.glob(".report-*"))
+
+
+def test_a_report_killed_after_its_swap_stays_the_new_one(tmp_path):
+    from app.experiment import outdir
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "b.png").write_text("old b.png")
+    killed = subprocess.run(  # killed at the sixth move: there is none, so it completes ...
+        [sys.executable, "-c", KILLED_MID_SWAP, str(out), "6"], cwd=ROOT, check=False
+    )
+    assert killed.returncode == 0
+    with outdir.staged_report(out, ("a.png", "b.png", "report.md")) as stage:
+        # ... and a done swap is not rolled back: the stale b.png does not come back
+        assert sorted(p.name for p in out.glob("*.*") if p.is_file()) == ["a.png", "report.md"]
+        (stage / "report.md").write_text("newest")
+    assert (out / "report.md").read_text() == "newest" and not (out / "a.png").exists()

@@ -8,6 +8,8 @@ each worker's protocol run, whose work is then lost).
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import json
 import logging
 import os
 import shutil
@@ -42,6 +44,10 @@ def output_dir(out: str | Path) -> Path:
 STAGE_PREFIX = ".report-"
 #: Inside a stage: the previous report's files while the new one is moved in.
 PREVIOUS = ".previous"
+#: Inside a stage: which files the swap moves aside and in (written before the first move).
+JOURNAL = "swap.json"
+#: Inside a stage: the swap is complete (written after the last move).
+DONE = "done"
 
 
 def check_report_targets(out: Path, files: Sequence[str]) -> None:
@@ -59,78 +65,92 @@ def staged_report(out: Path, files: Sequence[str]) -> Iterator[Path]:
     """A fresh directory inside ``out`` to write a report's ``files`` into.
 
     When the block ends normally, what was written there replaces the previous report in
-    ``out``: the previous report's files are moved aside into the stage, the new ones moved
-    in (``report.md``, named last, last), and on any error, Ctrl-C included, everything is
-    moved back, so ``out`` holds either the previous report or the new one, whole. A file of
-    the previous report that the new one did not write (a figure it had no data for) goes,
-    so no stale figure sits beside a report that does not describe it. When the block
-    raises, the partial report is deleted. A target that is not a file is refused before any
-    work. A stage left by a killed process is removed at the next report into ``out``, after
-    putting back any previous file it held that ``out`` lacks. Other things in ``out`` (a
-    run's ``state/``, a repeat's ``runs/``) are never touched.
+    ``out``: the swap notes in the stage what it will move, moves the previous report's files
+    aside into the stage, moves the new ones in (``report.md``, named last, last) and marks
+    itself done. On any error, Ctrl-C included, it is rolled back, so ``out`` holds either the
+    previous report or the new one, whole. A file of the previous report that the new one did
+    not write (a figure it had no data for) goes, so no stale figure sits beside a report that
+    does not describe it. When the block raises, the partial report is deleted.
+
+    The report holds a lock (flock) on ``out`` itself throughout, so two reports into one
+    ``out`` take turns, and a stage found while holding it was left by a killed report: it is
+    rolled back (or, if its swap was done, removed) before this one starts. A stage whose own
+    roll-back failed is left for that. A target that is not a file is refused before any
+    work. Other things in ``out`` (a run's ``state/``, a repeat's ``runs/``) are never touched.
     """
     check_report_targets(out, files)
-    _clear_abandoned_stages(out, files)
-    stage = Path(tempfile.mkdtemp(prefix=f"{STAGE_PREFIX}{os.getpid()}-", dir=out))
+    lock = os.open(out, os.O_RDONLY)  # (a lock on the directory itself: no file left behind)
     try:
-        yield stage
-        _swap_in(out, stage, files)
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for abandoned in sorted(out.glob(f"{STAGE_PREFIX}*")):
+            if abandoned.is_dir():
+                _settle(out, abandoned)
+        stage = Path(tempfile.mkdtemp(prefix=f"{STAGE_PREFIX}{os.getpid()}-", dir=out))
+        settled = False
+        try:
+            yield stage
+            _swap_in(out, stage, files)
+            settled = True
+        except BaseException:
+            settled = _roll_back(out, stage)
+            raise
+        finally:
+            if settled:
+                shutil.rmtree(stage, ignore_errors=True)
     finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        os.close(lock)  # (and with it the lock)
 
 
 def _swap_in(out: Path, stage: Path, files: Sequence[str]) -> None:
+    aside = [name for name in files if (out / name).is_file()]
+    new = [name for name in files if (stage / name).is_file()]
+    (stage / JOURNAL).write_text(json.dumps({"aside": aside, "new": new}), encoding="utf-8")
     previous = stage / PREVIOUS
     previous.mkdir()
-    aside: list[str] = []
-    moved: list[str] = []
-    try:
-        for name in files:
-            if (out / name).is_file():
-                os.replace(out / name, previous / name)
-                aside.append(name)
-        for name in files:
-            if (stage / name).is_file():
-                os.replace(stage / name, out / name)
-                moved.append(name)
-    except BaseException:
-        for name in moved:
-            with contextlib.suppress(OSError):
-                os.replace(out / name, stage / name)
-        for name in aside:
-            with contextlib.suppress(OSError):
-                os.replace(previous / name, out / name)
-        raise
     for name in aside:
-        if name not in moved:
+        os.replace(out / name, previous / name)
+    for name in new:
+        os.replace(stage / name, out / name)
+    (stage / DONE).touch()
+    for name in aside:
+        if name not in new:
             log.info("%s: removed, the new report has no such file", out / name)
 
 
-def _clear_abandoned_stages(out: Path, files: Sequence[str]) -> None:
-    """Remove the stages of reports whose process is gone (killed mid-report), restoring a
-    previous file one of them had moved aside if ``out`` has none."""
-    for stage in out.glob(f"{STAGE_PREFIX}*"):
-        pid_text = stage.name[len(STAGE_PREFIX) :].split("-", 1)[0]
-        if not stage.is_dir() or not pid_text.isdigit() or _alive(int(pid_text)):
-            continue
-        for name in files:
-            kept = stage / PREVIOUS / name
-            if kept.is_file() and not (out / name).exists():
-                os.replace(kept, out / name)
-                log.warning("%s: put back from a report that was killed", out / name)
-        shutil.rmtree(stage, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    if pid == os.getpid():
+def _roll_back(out: Path, stage: Path) -> bool:
+    """Undo a swap that did not finish: put back every previous file moved aside, remove the
+    new files that had no previous one. True when ``out`` is as before (or nothing had moved);
+    False if a file could not be put back, so the stage (holding it) must stay."""
+    try:
+        journal = json.loads((stage / JOURNAL).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return True  # nothing was moved
+    except (OSError, ValueError):
+        log.error("%s: the swap journal cannot be read; left for a person to sort", stage)
+        return False
+    if (stage / DONE).exists():
         return True
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        for name in journal["new"]:
+            if name not in journal["aside"] and not (stage / name).exists():
+                with contextlib.suppress(FileNotFoundError):
+                    os.replace(out / name, stage / name)  # (moved in: take it out again)
+        for name in journal["aside"]:
+            kept = stage / PREVIOUS / name
+            if kept.is_file():
+                os.replace(kept, out / name)
+    except OSError as exc:
+        log.error("%s: could not put the previous report back (%s); kept in %s", out, exc, stage)
         return False
-    except PermissionError:  # someone else's process
-        return True
     return True
+
+
+def _settle(out: Path, stage: Path) -> None:
+    """A stage a killed report left: roll its swap back (or it was done), then remove it."""
+    if _roll_back(out, stage):
+        if (stage / JOURNAL).exists() and not (stage / DONE).exists():
+            log.warning("%s: a report was killed while moving in; the previous one is back", out)
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 __all__ = ["check_report_targets", "output_dir", "staged_report"]
