@@ -833,6 +833,23 @@ class Store:
         rows = self._query("SELECT strategy FROM interactions ORDER BY id DESC LIMIT 1", ())
         return None if not rows else str(rows[0][0])
 
+    def last_learning_config(self) -> dict[str, Any] | None:
+        """The ``[learning]`` section of the config of the run that made the latest interaction
+        (its strategy's prior and parameters), None before the first or if that run recorded
+        none."""
+        rows = self._query(
+            "SELECT runs.config FROM interactions JOIN runs ON runs.id = interactions.run_id "
+            "ORDER BY interactions.id DESC LIMIT 1",
+            (),
+        )
+        if not rows:
+            return None
+        try:
+            learning = json.loads(rows[0][0]).get("learning")
+        except (ValueError, AttributeError):
+            return None
+        return learning if isinstance(learning, dict) else None
+
     def vote_counts(self) -> list[VoteCount]:
         """Per room and behaviour: times shown, votes taken part in, wins. Sorted by room
         (unknown room first) then behaviour; behaviours never shown in a room are absent."""

@@ -129,3 +129,36 @@ def test_show_names_the_best_by_the_strategy_the_store_learned_with(tmp_path, ca
     assert picks["paper"][0] == "the paper strategy" and picks["paper"][1][1][1] == "0"
     # a strategy this version does not know: the config's names the best
     assert picks["someone-elses"][0] == "the paper strategy"
+
+
+def test_show_uses_the_prior_the_store_learned_with(tmp_path, capsys):
+    """Thompson's best depends on its prior: 3 of 3 against 9 of 12 is the first behaviour
+    under Beta(1, 1) (4/5 > 10/14) and the second under Beta(5, 5) (8/13 < 14/22)."""
+    import dataclasses
+
+    from app.config import Config, config_to_dict
+
+    learned_with = Config()
+    learned_with = dataclasses.replace(
+        learned_with, learning=dataclasses.replace(learned_with.learning, prior=(5.0, 5.0))
+    )
+    state = tmp_path / "robot"
+    state.mkdir()
+    store = Store.open(state / DB_NAME)
+    run = store.start_run(mode="sim", config=config_to_dict(learned_with))
+    with Memory.open(store, new_map_factory=known_map, run_id=run, clock=VirtualClock()) as memory:
+        for _ in range(3):
+            memory.record_interaction((1, 1), (0, 2), 0, source="sim", strategy="thompson")
+        for i in range(12):
+            winner = 1 if i < 9 else 3
+            memory.record_interaction((1, 1), (1, 3), winner, source="sim", strategy="thompson")
+        cm = memory.map
+        wins, votes = cm.wins[1, 1], cm.votes[1, 1]
+        picks = {
+            prior: make_strategy(LearningConfig(strategy="thompson", prior=prior)).best(wins, votes)
+            for prior in ((1.0, 1.0), (5.0, 5.0))
+        }
+    assert picks[(1.0, 1.0)] != picks[(5.0, 5.0)]  # (so the check below can tell them apart)
+    assert main(["map", "show", "--state", str(state)]) == 0  # the default config: Beta(1, 1)
+    lines = capsys.readouterr().out.splitlines()
+    assert grid_after(lines, "best behaviour per node", rows=3)[1][1] == str(picks[(5.0, 5.0)])

@@ -28,23 +28,32 @@ def strategy_for_store(store: Store, config: Config) -> Strategy:
     """The strategy that names a stored map's best behaviours (``map show``, ``report``,
     ``serve``): the one the store's latest interaction recorded, since that is what the robot
     that learned the map chose and performs by (an experiment's store is ``paper``'s, whatever
-    the default config says); the config's when the store has no interaction yet or names a
-    strategy this version does not know. The prior and the paper strategy's parameters are the
-    config's either way."""
+    the default config says), with the prior and parameters its run recorded (Thompson's best
+    depends on the prior); the config's when the store has no interaction yet or names a
+    strategy this version does not know, and the config's parameters where the run recorded
+    none it can read."""
+    from app.config import ConfigError, config_from_dict
     from app.learning import STRATEGIES, make_strategy
 
     recorded = store.last_strategy()
-    name = config.learning.strategy
-    if recorded in STRATEGIES:
-        name = recorded
-    elif recorded is not None:
+    learning = config.learning
+    if recorded is None:
+        return make_strategy(learning)
+    if recorded not in STRATEGIES:
         log.warning(
             "the store's interactions name strategy %r, which this version does not know; "
             "naming the best behaviours by the config's %r",
             recorded,
-            name,
+            learning.strategy,
         )
-    return make_strategy(dataclasses.replace(config.learning, strategy=name))
+        return make_strategy(learning)
+    stored = store.last_learning_config()
+    if stored is not None:
+        try:
+            learning = config_from_dict({"learning": stored}, source="the store's run").learning
+        except ConfigError as exc:
+            log.warning("the store's run has a learning config this version cannot read: %s", exc)
+    return make_strategy(dataclasses.replace(learning, strategy=recorded))
 
 
 class StartupSignals:
