@@ -827,28 +827,24 @@ class Store:
                 for r in rows
             ]
 
-    def last_strategy(self) -> str | None:
-        """The learning strategy of the latest interaction (None before the first): what chose
-        the robot's pairs, and so what names the best it performs."""
-        rows = self._query("SELECT strategy FROM interactions ORDER BY id DESC LIMIT 1", ())
-        return None if not rows else str(rows[0][0])
-
-    def last_learning_config(self) -> dict[str, Any] | None:
-        """The ``[learning]`` section of the config of the run that made the latest interaction
-        (its strategy's prior and parameters), None before the first or if that run recorded
-        none."""
+    def latest_learning(self) -> tuple[str, dict[str, Any] | None] | None:
+        """What chose the robot's latest pair, and so names the best it performs: the latest
+        interaction's strategy, and the ``[learning]`` section (prior, parameters) of the run
+        that made it, or None where that run recorded none. None before the first
+        interaction."""
         rows = self._query(
-            "SELECT runs.config FROM interactions JOIN runs ON runs.id = interactions.run_id "
-            "ORDER BY interactions.id DESC LIMIT 1",
+            "SELECT interactions.strategy, runs.config FROM interactions "
+            "JOIN runs ON runs.id = interactions.run_id ORDER BY interactions.id DESC LIMIT 1",
             (),
         )
         if not rows:
             return None
+        strategy, config = str(rows[0][0]), rows[0][1]
         try:
-            learning = json.loads(rows[0][0]).get("learning")
+            learning = json.loads(config).get("learning")
         except (ValueError, AttributeError):
-            return None
-        return learning if isinstance(learning, dict) else None
+            learning = None
+        return strategy, learning if isinstance(learning, dict) else None
 
     def vote_counts(self) -> list[VoteCount]:
         """Per room and behaviour: times shown, votes taken part in, wins. Sorted by room

@@ -35,25 +35,33 @@ def strategy_for_store(store: Store, config: Config) -> Strategy:
     from app.config import ConfigError, config_from_dict
     from app.learning import STRATEGIES, make_strategy
 
-    recorded = store.last_strategy()
+    latest = store.latest_learning()
     learning = config.learning
-    if recorded is None:
+    if latest is None:
         return make_strategy(learning)
+    recorded, stored = latest
     if recorded not in STRATEGIES:
-        log.warning(
-            "the store's interactions name strategy %r, which this version does not know; "
-            "naming the best behaviours by the config's %r",
-            recorded,
-            learning.strategy,
+        _warn_once(
+            f"the store's interactions name strategy {recorded!r}, which this version does not "
+            f"know; naming the best behaviours by the config's {learning.strategy!r}"
         )
         return make_strategy(learning)
-    stored = store.last_learning_config()
     if stored is not None:
         try:
             learning = config_from_dict({"learning": stored}, source="the store's run").learning
         except ConfigError as exc:
-            log.warning("the store's run has a learning config this version cannot read: %s", exc)
+            _warn_once(f"the store's run has a learning config this version cannot read: {exc}")
     return make_strategy(dataclasses.replace(learning, strategy=recorded))
+
+
+_warned: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    """Log ``message`` the first time only: ``affecta serve`` asks at every map request."""
+    if message not in _warned:
+        _warned.add(message)
+        log.warning("%s", message)
 
 
 class StartupSignals:

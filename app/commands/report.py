@@ -19,7 +19,7 @@ from pathlib import Path
 
 from app.cli import UserError, add_config_option, add_state_option
 from app.commands._common import config_from_args, strategy_for_store
-from app.store import Store, StoreError, resolve_state_dir, store_path
+from app.store import StoreError, resolve_state_dir, store_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -63,10 +63,13 @@ def _report(args: argparse.Namespace) -> int:
     if not store_path(state).exists():
         raise UserError(f"{state}: no store here (run the robot or `affecta simulate` first)")
     try:
-        # the strategy that chose the store's pairs names each node's best, as the robot does
-        with Store.open(store_path(state), create=False, readonly=True) as store:
-            strategy = strategy_for_store(store, config)
-        summary = write_store_report(state, args.out, validation_votes=votes, strategy=strategy)
+        summary = write_store_report(
+            state,
+            args.out,
+            validation_votes=votes,
+            # the strategy that chose the store's pairs names each node's best, as the robot does
+            strategy_for=lambda store: strategy_for_store(store, config),
+        )
     except (StoreError, ValueError) as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:  # (the disk filled up, a figure's file is a directory, ...)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -408,17 +408,17 @@ def write_store_report(
     out: str | Path,
     *,
     validation_votes: tuple[int, int] | None = None,
-    strategy: Strategy | None = None,
+    strategy_for: Callable[[Store], Strategy] | None = None,
 ) -> dict[str, Any]:
     """The figures, ``summary.json`` and ``report.md`` of the store in ``state_dir``.
 
     Rooms are the labels the store recorded. ``validation_votes`` = (preferred, observers)
-    from a lab's own validation study adds the exact one-sided binomial test. ``strategy``
-    names a node's best behaviour (the validation picks, Figure 4) by its
-    :meth:`~app.learning.Strategy.best`: the robot's configured one, so the report names what
-    the robot performs (default: the paper's rule, :func:`app.learning.empirical_best`).
+    from a lab's own validation study adds the exact one-sided binomial test.
+    ``strategy_for(store)`` gives the strategy whose :meth:`~app.learning.Strategy.best`
+    names a node's best behaviour (the validation picks, Figure 4): the one the robot performs
+    by, so the report names what it performs (default: the paper's rule,
+    :func:`app.learning.empirical_best`).
     """
-    best_rule = strategy.best if strategy is not None else None
     out = output_dir(out)
     labels = behaviour_names()
     with staged_report(out, REPORT_FILES) as stage:
@@ -427,6 +427,8 @@ def write_store_report(
                 raise ValueError(f"{state_dir}: the store holds no map yet")
             rooms = rooms_in(store)
             cm = store.latest_map()
+            strategy = strategy_for(store) if strategy_for is not None else None
+            best_rule = strategy.best if strategy is not None else None
             trained = [
                 r
                 for r in rooms
