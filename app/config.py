@@ -392,6 +392,10 @@ class WebConfig:
     max_body_bytes: int = field(default=2048, metadata=_opt(_in_range(64, 65536)))
     #: Seconds between keep-alive comments on an idle event stream (finds dead clients).
     heartbeat_s: float = field(default=10.0, metadata=_opt(_in_range(0.05, 300)))
+    #: Seconds an event stream's device may leave sent data unacknowledged before the stream
+    #: is dropped (TCP_USER_TIMEOUT): a phone whose Wi-Fi drops sends no reset, and without
+    #: this its slot stays taken until TCP gives up, about a quarter of an hour later.
+    stream_timeout_s: float = field(default=20.0, metadata=_opt(_in_range(1.0, 3600)))
     #: Most event streams (open pages) at once; more are refused with 503.
     max_streams: int = field(default=32, metadata=_opt(_in_range(1, 1000)))
     #: Most event streams one other machine may hold (more get 429), so one device cannot

@@ -28,6 +28,8 @@ from app.store import Store, store_path
         ({"map": {"cols": 2**63 - 1}}, "map.cols"),
         ({"web": {"max_streams_per_client": 0}}, "web.max_streams_per_client"),
         ({"web": {"max_streams_per_client": 1001}}, "web.max_streams_per_client"),
+        ({"web": {"stream_timeout_s": 0.5}}, "web.stream_timeout_s"),
+        ({"web": {"stream_timeout_s": "20"}}, "web.stream_timeout_s"),
     ],
 )
 def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):

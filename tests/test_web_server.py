@@ -834,3 +834,118 @@ def test_this_machine_is_recognised_however_the_socket_writes_its_address(client
     from app.config import is_loopback_host
 
     assert is_loopback_host(client) is local
+
+
+class PhoneNetwork:
+    """A phone on its own network: a namespace joined to this machine by a veth pair whose
+    link can be cut, as a phone's Wi-Fi drops (no FIN, no reset: its packets just stop)."""
+
+    def __init__(self, tag: str, subnet: int) -> None:
+        self.namespace, self.here, self.there = f"affecta-phone-{tag}", f"afh{tag}", f"afp{tag}"
+        self.host_ip, self.phone_ip = f"10.{subnet}.77.1", f"10.{subnet}.77.2"
+
+    def build(self) -> None:
+        ns, here, there = self.namespace, self.here, self.there
+        self._ip("netns", "add", ns)
+        self._ip("link", "add", here, "type", "veth", "peer", "name", there)
+        self._ip("link", "set", there, "netns", ns)
+        self._ip("addr", "add", f"{self.host_ip}/24", "dev", here)
+        self._ip("link", "set", here, "up")
+        self._ip("-n", ns, "addr", "add", f"{self.phone_ip}/24", "dev", there)
+        self._ip("-n", ns, "link", "set", there, "up")
+
+    def run(self, *command: str, **popen: Any) -> Any:
+        """Start ``command`` on the phone."""
+        import subprocess
+
+        return subprocess.Popen(["ip", "netns", "exec", self.namespace, *command], **popen)
+
+    def cut(self) -> None:
+        """The phone's Wi-Fi drops: its end of the link goes down, silently."""
+        self._ip("-n", self.namespace, "link", "set", self.there, "down")
+
+    def remove(self) -> None:
+        import subprocess
+
+        subprocess.run(["ip", "netns", "del", self.namespace], capture_output=True)
+        subprocess.run(["ip", "link", "del", self.here], capture_output=True)
+
+    @staticmethod
+    def _ip(*args: str) -> None:
+        import subprocess
+
+        subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
+
+
+@pytest.fixture()
+def phone_network() -> Iterator[PhoneNetwork]:
+    """Needs root and iproute2 (CI has both); skipped elsewhere."""
+    import os
+    import shutil
+    import subprocess
+
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 to build a network namespace")
+    phone = PhoneNetwork(f"{os.getpid() % 100000}", 16 + os.getpid() % 200)
+    try:
+        phone.build()
+    except (subprocess.SubprocessError, OSError) as exc:
+        phone.remove()
+        pytest.skip(f"cannot build a network namespace here: {exc}")
+    try:
+        yield phone
+    finally:
+        phone.remove()
+
+
+PHONE_PAGE = """
+import socket, sys
+sock = socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=5)
+sock.sendall(b"GET /events HTTP/1.1\\r\\nHost: robot\\r\\n\\r\\n")
+got = b""
+while b"retry: 1000" not in got:
+    got += sock.recv(4096)
+print("following", flush=True)
+sys.stdin.read()  # the page stays open until the test ends it
+"""
+
+
+def test_a_device_that_drops_off_the_network_loses_its_stream_slot(
+    hub, votebox, clock, phone_network
+):
+    """A phone that leaves the Wi-Fi with the page open sends nothing more, not even a reset:
+    its stream must still end once the pings go unacknowledged for ``stream_timeout_s``,
+    not when TCP gives up a quarter of an hour later, or its slots stay taken."""
+    import subprocess
+    import sys
+
+    with make_server(
+        hub, votebox, clock, host="0.0.0.0", heartbeat_s=0.2, stream_timeout_s=1.0
+    ) as server:
+        page = phone_network.run(
+            sys.executable,
+            "-c",
+            PHONE_PAGE,
+            phone_network.host_ip,
+            str(server.port),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert page.stdout is not None and page.stdout.readline() == "following\n"
+            assert server.stream_count == 1
+            time.sleep(1.5)  # pings go out and are acknowledged: the live page keeps its stream
+            assert server.stream_count == 1
+            phone_network.cut()
+            cut_at = time.monotonic()
+            wait_until(
+                "the vanished phone's slot to be freed",
+                lambda: server.stream_count == 0,
+                timeout=15.0,
+            )
+            # heartbeat + timeout + a ping that fails: about 1.5 s
+            assert time.monotonic() - cut_at < 5.0
+        finally:
+            page.kill()
+            page.wait(10)

@@ -7,9 +7,10 @@ stream (``/events``, server-sent events) holds its thread and reads its own boun
 hub drops that subscriber's oldest events instead). Idle streams get a ``ping`` every
 ``heartbeat_s``; writing it to a dead client fails, and the stream is dropped. A page that
 closes its stream is noticed within :data:`HANGUP_POLL_S`, so its slot is free again at once.
-Streams are limited in all (``max_streams``) and per other machine (``max_streams_per_client``),
-with a reserve for this machine, so no device on the network can lock the others, or the
-robot's own screen, out of live updates.
+A device that drops off the network without closing is dropped once what was sent to it
+stays unacknowledged for ``stream_timeout_s``. Streams are limited in all (``max_streams``)
+and per other machine (``max_streams_per_client``), with a reserve for this machine, so no
+device on the network can lock the others, or the robot's own screen, out of live updates.
 
 Every request is checked before anything happens, and a refusal is a 4xx JSON error
 ``{"error": "..."}`` that changed nothing. No endpoint can move the robot: the only write is a
@@ -114,6 +115,26 @@ def client_key(address: str) -> str:
     if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
         return str(ip.ipv4_mapped)
     return str(ip)
+
+
+def limit_unacknowledged(sock: socket.socket, seconds: float) -> bool:
+    """Make ``sock`` fail once data it sent has gone unacknowledged for ``seconds``.
+
+    A device whose network vanished (a phone off Wi-Fi) sends neither FIN nor reset, so
+    :func:`hung_up` cannot see it, and writes only fill the send buffer while TCP retransmits,
+    for about a quarter of an hour by Linux's default. TCP_USER_TIMEOUT (Linux) bounds that; the
+    stream's heartbeat keeps data outstanding, so the next write after the limit fails. False
+    where the platform has no such option: there the stream ends when TCP gives up.
+    """
+    option = getattr(socket, "TCP_USER_TIMEOUT", None)
+    if option is None:
+        return False
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, option, max(1, round(seconds * 1000)))
+    except OSError as exc:
+        log.debug("TCP_USER_TIMEOUT not set on an event stream: %s", exc)
+        return False
+    return True
 
 
 def hung_up(sock: socket.socket) -> bool:
@@ -659,6 +680,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         app = self.app
         sub = app._open_stream(self.client_address[0])
         try:
+            limit_unacknowledged(self.connection, app.config.stream_timeout_s)
             self.send_response(200)
             self.send_header("Content-Type", "text/event-stream; charset=utf-8")
             self.send_header("Cache-Control", "no-store")
