@@ -355,6 +355,17 @@ def _pairing_token(value: Any) -> str | None:
     return None
 
 
+def _ip_addresses(value: Any) -> str | None:
+    import ipaddress
+
+    for address in value:
+        try:
+            ipaddress.ip_address(address)
+        except ValueError:
+            return f"must be IP addresses (a device's, as the robot sees it), got {address!r}"
+    return None
+
+
 def is_loopback_host(host: str) -> bool:
     """Whether ``host`` only accepts connections from this machine (127.0.0.0/8, ::1, localhost)."""
     import ipaddress
@@ -401,6 +412,9 @@ class WebConfig:
     #: Most event streams one other machine may hold (more get 429), so one device cannot
     #: lock the rest out; this machine (the robot's own screen) is not limited per client.
     max_streams_per_client: int = field(default=4, metadata=_opt(_in_range(1, 1000)))
+    #: Addresses of devices that are the robot's own screen, as this machine is: a phone used
+    #: as the face. They share this machine's reserve of streams and are shown the pairing code.
+    face_addresses: tuple[str, ...] = field(default=(), metadata=_opt(_ip_addresses))
     #: Wrong tokens one client may send per minute before its votes are refused with 429.
     token_attempts_per_min: int = field(default=10, metadata=_opt(_in_range(1, 1000)))
 
@@ -533,7 +547,10 @@ def _type_name(tp: Any) -> str:
     if origin in (Union, types.UnionType):
         return " or ".join(_type_name(a) for a in typing.get_args(tp) if a is not type(None))
     if origin is tuple:
-        return "an array of " + ", ".join(_type_name(a) for a in typing.get_args(tp))
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"an array of {_type_name(args[0]).split(' ', 1)[-1]}s"
+        return "an array of " + ", ".join(_type_name(a) for a in args)
     if origin in (dict, Mapping):
         return "a table"
     if dataclasses.is_dataclass(tp):
@@ -561,6 +578,10 @@ def _convert(value: Any, tp: Any, source: str, key: str) -> Any:
         return _build(tp, value, source, key)
     if origin is tuple:
         args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]: an array of any length
+            if not isinstance(value, list):
+                raise ConfigError(source, key, f"expected {_type_name(tp)}, got {value!r}")
+            return tuple(_convert(v, args[0], source, f"{key}[{i}]") for i, v in enumerate(value))
         if not isinstance(value, list) or len(value) != len(args):
             raise ConfigError(source, key, f"expected {_type_name(tp)}, got {value!r}")
         return tuple(

@@ -676,6 +676,45 @@ def test_a_client_that_only_stops_sending_keeps_its_stream(hub, votebox, clock):
         wait_until("the closed stream's slot to be freed", lambda: server.stream_count == 0)
 
 
+def test_a_phone_named_as_the_face_is_served_as_the_robots_own_screen(hub, votebox, clock):
+    """A phone used as the face is another device on the network: unless the config names
+    it, it gets a device's share of streams and no pairing code to show."""
+    lan = a_lan_address()
+    face = {"host": "0.0.0.0", "token": "424242", "max_streams": 6, "max_streams_per_client": 2}
+
+    def follow(server: WebServer, pages: int) -> list[int]:
+        opened = [open_events(server.port, lan) for _ in range(pages)]
+        for _, _, _, stream in opened:
+            if stream is not None:
+                hang_up(stream)
+        wait_until("the pages to close", lambda: server.stream_count == 0)
+        return [status for status, *_ in opened]
+
+    def state_seen_by_the_phone(server: WebServer) -> Any:
+        conn = http.client.HTTPConnection(lan, server.port, timeout=5, source_address=(lan, 0))
+        try:
+            conn.request("GET", "/api/state")
+            return json.loads(conn.getresponse().read())
+        finally:
+            conn.close()
+
+    with make_server(hub, votebox, clock, **face) as server:
+        assert follow(server, 4) == [200, 200, 429, 429]
+        assert "pairing_code" not in state_seen_by_the_phone(server)
+    with make_server(hub, votebox, clock, face_addresses=(lan,), **face) as server:
+        assert follow(server, 4) == [200] * 4  # the face's reserve, beyond a device's share
+        assert state_seen_by_the_phone(server)["pairing_code"] == "424242"
+
+
+def test_face_addresses_must_be_ip_addresses():
+    with pytest.raises(ConfigError, match=r"web\.face_addresses.*'robot-face\.local'"):
+        config_from_dict({"web": {"face_addresses": ["192.168.1.50", "robot-face.local"]}})
+    with pytest.raises(ConfigError, match=r"web\.face_addresses.*array of strings"):
+        config_from_dict({"web": {"face_addresses": "192.168.1.50"}})
+    loaded = config_from_dict({"web": {"face_addresses": ["192.168.1.50", "fe80::1"]}})
+    assert loaded.web.face_addresses == ("192.168.1.50", "fe80::1")
+
+
 class PhonesOnLoopback(WebServer):
     """Counts 127.0.0.2 and up as other machines: they stand for phones on the Wi-Fi (one
     machine has one network address, and may have none)."""

@@ -225,6 +225,7 @@ class WebServer:
         # each open stream and the client it counts against (None: this machine)
         self._streams: dict[Subscription, str | None] = {}
         self._per_client: collections.Counter[str] = collections.Counter()
+        self._face_keys = frozenset(client_key(a) for a in config.face_addresses)
         self._streams_lock = threading.Lock()
         self._stopping = threading.Event()
         self._urls: list[str] = []
@@ -336,8 +337,9 @@ class WebServer:
         return min(self.config.max_streams_per_client, self.config.max_streams // 2)
 
     def is_local_client(self, address: str) -> bool:
-        """Whether a request from ``address`` comes from this machine (the robot's own screen)."""
-        return is_loopback_host(address)
+        """Whether a request from ``address`` comes from the robot's own screen: this machine,
+        or a device ``face_addresses`` names (a phone used as the face)."""
+        return is_loopback_host(address) or client_key(address) in self._face_keys
 
     def state(self, *, local: bool = False) -> dict[str, Any]:
         """``/api/state``: what the pages need to start: mode, voting, question, latest events.
