@@ -221,4 +221,9 @@ def test_few_seeds_on_many_workers_run_one_job_per_run_instead():
     assert plan_jobs(seeds(100), workers=2) == seeds(100)  # the shared phase one pays
     assert plan_jobs(seeds(2), workers=2) == seeds(2)  # each worker one seed
     assert plan_jobs(seeds(3), workers=1) == seeds(3)  # one worker: sharing is free
+    # three seeds on two cores: two shared jobs, then the third seed's runs side by side,
+    # rather than one worker idle while the other runs a whole shared job
+    three = plan_jobs(seeds(3), workers=2)
+    assert three[:2] == seeds(3)[:2]
+    assert sorted((job[0], job[1]) for job in three[2:]) == [(("paper",), 2), (("thompson",), 2)]
     assert plan_jobs([], workers=2) == []

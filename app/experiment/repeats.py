@@ -113,24 +113,37 @@ PHASE_ONE_SHARE = 0.156
 
 
 def plan_jobs(jobs: list[Job], workers: int) -> list[Job]:
-    """``jobs`` (one per seed, its strategies sharing phase one), or one job per run where
-    that finishes sooner on ``workers`` processes.
+    """``jobs`` (one per seed, its strategies sharing phase one), with the last few split
+    into one job per run where that finishes sooner on ``workers`` processes.
 
     A seed's job runs its strategies one after the other, which saves the shared phase one
-    but can leave workers idle when there are few seeds (one seed of two strategies on two
-    cores would take almost twice as long as two jobs of one). The plan whose jobs, handed
-    out in order to the first free worker as the pool does, finish first wins: a job of
-    ``k`` strategies counts ``k - (k - 1) *`` :data:`PHASE_ONE_SHARE` runs.
+    but can leave workers idle at the end (one seed of two strategies on two cores would take
+    almost twice as long as two jobs of one; three seeds leave one worker idle for the last
+    job). The plan whose jobs, handed out in order to the first free worker as the pool does,
+    finish first wins, the one that splits fewest on a tie: a job of ``k`` strategies counts
+    ``k - (k - 1) *`` :data:`PHASE_ONE_SHARE` runs. Only the tail is ever worth splitting, so
+    at most ``2 * workers`` jobs are tried split.
     """
-    shared = [len(job[0]) - (len(job[0]) - 1) * PHASE_ONE_SHARE for job in jobs]
-    single = [1.0] * sum(len(job[0]) for job in jobs)
-    if _finishing_time(shared, workers) <= _finishing_time(single, workers):
-        return jobs
-    return [
-        ((strategy,), seed, fields, out, base)
-        for strategies, seed, fields, out, base in jobs
-        for strategy in strategies
-    ]
+
+    def cost(job: Job) -> float:
+        k = len(job[0])
+        return k - (k - 1) * PHASE_ONE_SHARE
+
+    def split(job: Job) -> list[Job]:
+        strategies, seed, fields, out, base = job
+        return [((strategy,), seed, fields, out, base) for strategy in strategies]
+
+    best: tuple[float, int] | None = None
+    for tail in range(min(len(jobs), 2 * max(1, workers)) + 1):
+        kept = len(jobs) - tail
+        costs = [cost(job) for job in jobs[:kept]]
+        costs += [1.0 for job in jobs[kept:] for _ in job[0]]
+        finish = _finishing_time(costs, workers)
+        if best is None or finish < best[0] - 1e-9:
+            best = (finish, tail)
+    tail = 0 if best is None else best[1]
+    kept = len(jobs) - tail
+    return jobs[:kept] + [run for job in jobs[kept:] for run in split(job)]
 
 
 def _finishing_time(costs: list[float], workers: int) -> float:
