@@ -64,6 +64,17 @@ def seed_value(text: str) -> int:
     return value
 
 
+def count_value(text: str) -> int:
+    """argparse ``type`` of a count (``--last N``): an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, not {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, not {value}")
+    return value
+
+
 def positive_number(text: str) -> float:
     """argparse ``type`` of a length or rate: a finite number > 0."""
     try:

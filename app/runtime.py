@@ -129,17 +129,21 @@ class Transition:
     node: str
     old: str
     new: str
+    #: The store's run (``runs.id``) that made the change, so the log lines up with the store;
+    #: None in logs written before runs were recorded in it, or without a store.
+    run: int | None = None
 
     def to_json(self) -> str:
-        return json.dumps(
-            {
-                "tick": self.tick,
-                "t": round(self.t, 6),
-                "node": self.node,
-                "from": self.old,
-                "to": self.new,
-            }
-        )
+        record: dict[str, Any] = {
+            "tick": self.tick,
+            "t": round(self.t, 6),
+            "node": self.node,
+            "from": self.old,
+            "to": self.new,
+        }
+        if self.run is not None:
+            record["run"] = self.run
+        return json.dumps(record)
 
 
 def read_transitions(path: str | Path) -> Iterator[Transition]:
@@ -158,8 +162,14 @@ def read_transitions(path: str | Path) -> Iterator[Transition]:
             continue
         try:
             d = json.loads(line.decode("utf-8"))
+            run = d.get("run")
             yield Transition(
-                int(d["tick"]), float(d["t"]), str(d["node"]), str(d["from"]), str(d["to"])
+                int(d["tick"]),
+                float(d["t"]),
+                str(d["node"]),
+                str(d["from"]),
+                str(d["to"]),
+                None if run is None else int(run),
             )
         except (ValueError, KeyError, TypeError) as exc:  # (UnicodeDecodeError is a ValueError)
             if i == len(lines) and not line.endswith(b"\n"):
@@ -194,12 +204,20 @@ def open_log_for_append(path: Path) -> IO[str]:
 
 
 class _TransitionRecorder:
-    """Compares every node's status after a tick with the last one and logs the changes."""
+    """Compares every node's status after a tick with the last one and logs the changes.
 
-    def __init__(self, root: py_trees.behaviour.Behaviour, out: IO[str] | None) -> None:
+    A tick's changes are written and flushed together, so a kill loses at most the tick it
+    interrupts (a torn line the next run cuts off), never the buffer's worth of earlier ticks
+    the store already holds the data of.
+    """
+
+    def __init__(
+        self, root: py_trees.behaviour.Behaviour, out: IO[str] | None, run: int | None = None
+    ) -> None:
         self.nodes = list(root.iterate())
         self.last = [n.status for n in self.nodes]
         self.out = out
+        self.run = run
         self.count = 0
 
     def record(self, tick: int, now: float) -> bool:
@@ -207,14 +225,18 @@ class _TransitionRecorder:
         nodes, last = self.nodes, self.last
         if [n.status for n in nodes] == last:  # most ticks change nothing
             return False
+        lines = []
         for i, node in enumerate(nodes):
             status = node.status
             if status is not last[i]:
                 if self.out is not None:
-                    t = Transition(tick, now, node.name, last[i].name, status.name)
-                    self.out.write(t.to_json() + "\n")
+                    t = Transition(tick, now, node.name, last[i].name, status.name, self.run)
+                    lines.append(t.to_json() + "\n")
                 last[i] = status
                 self.count += 1
+        if self.out is not None:
+            self.out.write("".join(lines))
+            self.out.flush()
         return True
 
     def close(self) -> None:
@@ -269,7 +291,7 @@ class Runtime:
         out = None
         if state_dir is not None and config.runtime.transitions:
             out = open_log_for_append(Path(state_dir) / TRANSITIONS_FILE)
-        self._recorder = _TransitionRecorder(root, out)
+        self._recorder = _TransitionRecorder(root, out, getattr(self.memory, "run_id", None))
         from behaviors.identify import IdentifyContext
         from behaviors.learn import Learn
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from app.cli import main
 
 
@@ -19,7 +21,12 @@ def test_simulate_prints_progress_and_a_summary_then_status_reads_it(tmp_path, c
     assert "store: 1 runs" in out
     assert main(["status", "--state", str(state), "--transitions", "--last", "3"]) == 0
     out, _ = capsys.readouterr()
-    assert len(out.strip().splitlines()) == 3 and "->" in out
+    lines = out.strip().splitlines()
+    assert len(lines) == 3 and all(line.startswith("run 1 ") and "->" in line for line in lines)
+    with pytest.raises(SystemExit) as refused:
+        main(["status", "--state", str(state), "--transitions", "--last", "-3"])
+    assert refused.value.code == 2
+    assert "--last: expected an integer >= 0, not -3" in capsys.readouterr().err
 
 
 def test_simulate_refuses_a_bad_room(tmp_path, capsys):

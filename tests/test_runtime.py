@@ -210,6 +210,34 @@ def test_a_torn_last_transition_is_cut_off_before_the_next_run_appends(tmp_path)
     assert {t.node for t in second_run if t.tick == 1} >= {"Safety guard", "Measure context"}
 
 
+def test_the_transition_log_on_disk_keeps_up_with_the_store_and_names_the_run(tmp_path):
+    """A kill must not take the log back further than the store: each tick's changes are on
+    disk (flushed to the OS) before the next tick, and each names the store's run."""
+    rt = open_runtime(tmp_path, "train")
+    try:
+        rt.run(until=lambda r: r.counts.interactions >= 1, seconds=600)
+        # read while the run is still open, as a kill right now would leave the file
+        on_disk = list(read_transitions(tmp_path))
+        assert len(on_disk) == rt.transitions_logged
+        store = rt.services.memory.store
+        interaction = store.interactions()[0]
+        assert {t.run for t in on_disk} == {interaction.run_id}
+        ticks_before = rt.ticks
+        rt.run(seconds=2)
+        assert rt.ticks > ticks_before
+        assert len(list(read_transitions(tmp_path))) == rt.transitions_logged
+    finally:
+        rt.close()
+    second = open_runtime(tmp_path, "explore", people=0)
+    try:
+        second.run(seconds=3)
+        run_ids = {t.run for t in read_transitions(tmp_path)}
+        assert run_ids == {interaction.run_id, second.memory.run_id}
+        assert second.memory.run_id != interaction.run_id
+    finally:
+        second.close()
+
+
 def test_a_transition_line_that_is_not_text_is_named(tmp_path):
     (tmp_path / "transitions.jsonl").write_bytes(
         b'{"tick": 1, "t": 0.0, "node": "a", "from": "INVALID", "to": "RUNNING"}\n'

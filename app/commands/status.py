@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from app.cli import UserError, add_config_option, add_state_option
+from app.cli import UserError, add_config_option, add_state_option, count_value
 from app.commands._common import config_from_args
 from app.store import Store, StoreError, resolve_state_dir, store_path
 
@@ -21,7 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="replay the behaviour tree's status changes (transitions.jsonl)",
     )
-    p.add_argument("--last", type=int, metavar="N", help="with --transitions: only the last N")
+    p.add_argument(
+        "--last", type=count_value, metavar="N", help="with --transitions: only the last N"
+    )
     p.set_defaults(handler=_status)
 
 
@@ -73,10 +75,11 @@ def _transitions(state: object, args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from None
     if args.last is not None:
-        items = items[-max(0, args.last) :] if args.last > 0 else []
+        items = items[-args.last :] if args.last > 0 else []
     for t in items:
         if args.json:
             print(t.to_json())
         else:
-            print(f"{t.t:10.3f}s  tick {t.tick:>7}  {t.node:<20} {t.old:>8} -> {t.new}")
+            run = "" if t.run is None else f"run {t.run:<4} "
+            print(f"{run}{t.t:10.3f}s  tick {t.tick:>7}  {t.node:<20} {t.old:>8} -> {t.new}")
     return 0
