@@ -519,6 +519,21 @@ def check_state_dir(config: Config, cli_state: str | None = None) -> Check:
     )
 
 
+def check_behavior_table(config: Config) -> Check:
+    """The behaviour table (``[tree] behaviors_file``, else the built-in one) reads and checks."""
+    from app.behavior_table import BehaviorTableError, configured_behavior_table
+
+    name = "behaviour table"
+    try:
+        table = configured_behavior_table(config)
+    except BehaviorTableError as exc:
+        return Check(
+            name, False, str(exc), "edit that entry (app/data/behaviors.toml explains each)"
+        )
+    source = config.tree.behaviors_file or "built-in"
+    return Check(name, True, f"{source}: intensities 0..{len(table) - 1}")
+
+
 def check_plugins(config: Config) -> Check:
     """Every attribute plugin loads, and the config's ``[attributes.NAME]`` sections match."""
     from app.config import ConfigError
@@ -583,6 +598,7 @@ def run_checks(
         _guarded("microphone", lambda: check_microphone(config)),
         _guarded("voice", lambda: check_voice(config, play=speak)),
         _guarded("state dir", lambda: check_state_dir(config, state)),
+        _guarded("behaviour table", lambda: check_behavior_table(config)),
         _guarded("plugins", lambda: check_plugins(config)),
     ]
     return checks

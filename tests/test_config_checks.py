@@ -148,6 +148,36 @@ def test_a_relative_behaviors_file_is_read_beside_the_config_file(tmp_path, caps
     assert "tree.behaviors_file = 'missing.toml'" in err and "no such file" in err
 
 
+@pytest.mark.parametrize("command", ["tree", "doctor", "run"])
+def test_a_bad_behaviour_table_is_named_by_tree_doctor_and_run(command, tmp_path, capsys):
+    """The table's header says to check an edit with ``affecta tree`` or ``doctor``; ``run``
+    on the robot must refuse it in one line (exit 2), not with a traceback."""
+    from importlib import resources
+
+    table = resources.files("app.data").joinpath("behaviors.toml").read_text(encoding="utf-8")
+    fast = table.replace("speed_mm_s = 280", "speed_mm_s = 900", 1)
+    assert fast != table
+    (tmp_path / "fast.toml").write_text(fast)
+    config = tmp_path / "robot.toml"
+    config.write_text(
+        '[robot]\nbackend = "roomba"\nport = "/dev/nonexistent-affecta"\n'
+        '[tree]\nbehaviors_file = "fast.toml"\n'
+    )
+    argv = {
+        "tree": ["tree", "--config", str(config)],
+        "doctor": ["doctor", "--config", str(config), "--state", str(tmp_path / "s")],
+        "run": ["run", "--config", str(config), "--state", str(tmp_path / "s"), "--votes", "none"],
+    }[command]
+    code = main(argv)
+    out, err = capsys.readouterr()
+    said = out + err
+    assert code != 0, said
+    assert "tree.behaviors_file = 'fast.toml'" in said and "speed_mm_s" in said and "900" in said
+    assert "Traceback" not in said
+    if command != "doctor":
+        assert code == 2 and "Perform" not in out  # refused before anything else happened
+
+
 def test_output_cut_short_by_its_reader_is_not_a_traceback(tmp_path):
     import json
 

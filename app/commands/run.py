@@ -39,6 +39,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
+    from app.behavior_table import BehaviorTableError
     from app.hardware import HardwareError
     from app.memory import MapMismatchError
     from app.runtime import Runtime
@@ -64,7 +65,7 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
         rt = Runtime.open(
             config, args.mode, state_dir=state, votebox=votebox, sources=sources, room=args.room
         )
-    except (HardwareError, StoreError, MapMismatchError) as exc:
+    except (HardwareError, StoreError, MapMismatchError, BehaviorTableError) as exc:
         raise UserError(str(exc)) from None
     try:  # (nothing that can be interrupted between the open and this try)
         if args.votes in ("buttons", "both"):

@@ -1,10 +1,13 @@
-"""``affecta tree``: draw a mode's behaviour tree (no robot needed: trees take config only)."""
+"""``affecta tree``: draw a mode's behaviour tree (no robot needed: trees take config only).
+
+It also checks the behaviour table the config names, so a researcher who edited it finds a
+mistake here rather than when the robot starts."""
 
 from __future__ import annotations
 
 import argparse
 
-from app.cli import add_config_option
+from app.cli import UserError, add_config_option
 from app.commands._common import config_from_args
 from app.modes import MODES, TREE_FORMATS
 
@@ -18,8 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _tree(args: argparse.Namespace) -> int:
+    from app.behavior_table import BehaviorTableError, configured_behavior_table
     from trees import create_tree, render_tree
 
     config = config_from_args(args)
+    try:  # (the table is what an edited config most often gets wrong; run would refuse it)
+        configured_behavior_table(config)
+    except BehaviorTableError as exc:
+        raise UserError(str(exc)) from None
     print(render_tree(create_tree(config, args.mode), args.format), end="")
     return 0
