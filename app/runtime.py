@@ -334,7 +334,7 @@ class Runtime:
         from app.plugins import load_plugins
         from app.store import Store, store_path
         from behaviors.common import Services
-        from trees import create_tree
+        from trees import check_unique_names, create_tree
 
         simulated = config.robot.backend == "sim"
         if simulated and world is None:
@@ -344,6 +344,7 @@ class Runtime:
         if not simulated and world is not None:
             raise ValueError("a SimWorld only goes with a simulated robot (robot.backend = 'sim')")
         root = create_tree(config, mode)  # checks the mode before anything is opened
+        check_unique_names(root)  # (a tree a researcher built or patched in, too)
         table = configured_behavior_table(config)
         plugins = load_plugins(config)
         attributes = plugins.enabled

@@ -72,3 +72,56 @@ def test_validation_at_a_node_without_votes_measures_again_instead_of_failing_ev
         assert rt.counts.interactions == 0  # and validation never learns
     finally:
         rt.close()
+
+
+def _with_two_speeches(config: Config, names: tuple[str, str]) -> py_trees.behaviour.Behaviour:
+    """The train tree with a sentence after Pick candidates and another after Learn, as a
+    researcher adds them: behaviours named ``names``."""
+    from behaviors.speech import Speak
+
+    root = create_tree(config, "train")
+    task = root.children[1]
+    first = next(i for i, c in enumerate(task.children) if c.name == "Pick candidates")
+    task.insert_child(Speak("Let me think about the room.", name=names[0]), first + 1)
+    learn = next(i for i, c in enumerate(task.children) if c.name == "Learn")
+    task.insert_child(Speak("I have written that down.", name=names[1]), learn + 1)
+    return root
+
+
+def test_a_tree_with_two_behaviours_of_one_name_is_refused_before_anything_opens(
+    tmp_path, monkeypatch
+):
+    """A round remembers its steps by name: a second ``Speak`` would be taken as done and
+    never say its sentence. The tree is refused, naming the name, and no run is recorded."""
+    from tree_fixtures import open_runtime, quick_config
+
+    import trees
+    from trees import check_unique_names
+
+    config = quick_config(0)
+    tree = _with_two_speeches(config, ("Speak", "Speak"))
+    with pytest.raises(ValueError, match=r"sharing a name: 'Speak' \(2x\)"):
+        check_unique_names(tree)
+    monkeypatch.setattr(
+        trees, "create_tree", lambda cfg, mode: _with_two_speeches(cfg, ("Speak", "Speak"))
+    )
+    with pytest.raises(ValueError, match="'Speak'"):
+        open_runtime(tmp_path, "train", config=config)
+    assert not (tmp_path / "affecta.db").exists()
+
+
+def test_two_behaviours_with_their_own_names_both_run_each_round(tmp_path, monkeypatch):
+    from tree_fixtures import open_runtime, quick_config
+
+    import trees
+
+    names = ("Say thinking", "Say noted")
+    monkeypatch.setattr(trees, "create_tree", lambda cfg, mode: _with_two_speeches(cfg, names))
+    rt = open_runtime(tmp_path, "train", config=quick_config(0))
+    try:
+        rt.run(until=lambda r: r.counts.rounds >= 2, seconds=1200)
+        said = [u.text for u in rt.robot.voice.said]
+    finally:
+        rt.close()
+    assert said.count("Let me think about the room.") >= 2
+    assert said.count("I have written that down.") >= 2

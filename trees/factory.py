@@ -85,9 +85,32 @@ def create_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
     task = py_trees.composites.Sequence(
         name=f"{mode.capitalize()} round", memory=True, children=[*children, FinishRound()]
     )
-    return py_trees.composites.Selector(
+    root = py_trees.composites.Selector(
         name=f"Affecta ({mode})", memory=False, children=[SafetyGuard(), task]
     )
+    check_unique_names(root)
+    return root
+
+
+def check_unique_names(root: py_trees.behaviour.Behaviour) -> None:
+    """Refuse a tree in which two behaviours share a name.
+
+    A round remembers the steps it has done by name (so a safety stop resumes where it was),
+    and the transition log records each change by name: a second ``Speak`` left with its
+    default name would be taken as done and silently skipped, and the log could not tell the
+    two apart. ValueError naming the duplicates.
+    """
+    seen: dict[str, int] = {}
+    for node in root.iterate():
+        seen[node.name] = seen.get(node.name, 0) + 1
+    twice = sorted(name for name, count in seen.items() if count > 1)
+    if twice:
+        names = ", ".join(f"{name!r} ({seen[name]}x)" for name in twice)
+        raise ValueError(
+            f"the tree has behaviours sharing a name: {names}; give each its own name "
+            "(e.g. Speak(text, name='Say goodbye')): a round remembers its steps, and the "
+            "transition log its changes, by name"
+        )
 
 
 def render_tree(root: py_trees.behaviour.Behaviour, fmt: str = "ascii") -> str:
