@@ -407,6 +407,7 @@ class Runtime:
                 attributes=attributes,
                 rng=rng,
                 room=room_of,
+                participant=(lambda: None) if world is None else world.participant,
             )
             runtime = cls(
                 config=config,

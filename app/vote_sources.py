@@ -53,7 +53,9 @@ class SimPersonVoter:
     ``person_at(now)`` is the person present (a :class:`app.sim.people.SimPerson`, or None);
     ``area_m2()`` the floor area of the room the robot is in now. When a question opens, the
     person there (if any, and if they answer at all) decides at once from the preference model
-    and submits after their ``answer_delay_s``; one who has left by then never answers.
+    and submits after their ``answer_delay_s``; one who has left by then never answers, and
+    neither does one who sat down after the robot saw its audience (the question's
+    ``audience_since``): they did not see both behaviours.
     """
 
     name = "sim-person"
@@ -82,6 +84,10 @@ class SimPersonVoter:
         if event != "opened" or not isinstance(item, Question):
             return
         person = self._person_at(item.asked_at)
+        since = item.audience_since
+        if person is not None and since is not None and not person.present(since):
+            log.debug("person %s came during the show; not answering", person.person_id)
+            person = None
         choice = None
         if person is not None:
             choice = person.vote(self._model, self._area(), item.first, item.second, self._rng)

@@ -36,6 +36,10 @@ class Question:
     labels: tuple[str, str]
     asked_at: float
     deadline: float
+    #: When the robot saw the person it shows the pair to (the round's Wait for person), so a
+    #: vote source that knows who is there can tell that person from one who came later and
+    #: saw only part of the show; None where no one was seen first.
+    audience_since: float | None = None
 
     def winner(self, choice: Choice) -> int:
         """The behaviour index a choice names."""
@@ -92,6 +96,7 @@ class VoteBox:
         labels: tuple[str, str],
         now: float,
         timeout_s: float,
+        audience_since: float | None = None,
     ) -> Question:
         """Ask a new question; any question still open is closed unanswered first."""
         if first == second:
@@ -110,6 +115,7 @@ class VoteBox:
                 labels=labels,
                 asked_at=now,
                 deadline=now + timeout_s,
+                audience_since=audience_since,
             )
             self._question = question
             self._answer = None

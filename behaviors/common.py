@@ -58,7 +58,9 @@ class Services:
     ``robot`` is an :class:`app.hardware.Robot` (opened); ``memory`` an
     :class:`app.memory.Memory`; ``attributes`` the enabled :class:`app.sampling.Attribute`
     list; ``room`` says which room the robot is in, for the store's per-room statistics (the
-    simulation knows it; on the robot it is the configured label or None).
+    simulation knows it; on the robot it is the configured label or None); ``participant``
+    who sits in front of the robot, where that is known (the simulation's person; None on the
+    robot, whose camera sees a face, not who it is), for the store's interactions.
     """
 
     config: Config
@@ -73,6 +75,7 @@ class Services:
     attributes: tuple[Any, ...]
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
     room: Callable[[], str | None] = field(default=lambda: None)
+    participant: Callable[[], str | None] = field(default=lambda: None)
 
 
 def services_from(kwargs: dict[str, Any], who: str) -> Services:

@@ -19,7 +19,7 @@ from py_trees.common import Status
 
 from app.votes import Answer
 from app.web.schema import publish_map_changed, publish_vote
-from behaviors.common import ANSWER, NODE, PAIR, Step, done_steps
+from behaviors.common import ANSWER, NODE, PAIR, PERSON, Step, done_steps
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +36,8 @@ class Learn(Step):
     def on_tick(self) -> Status:
         s = self.s
         node, pair, answer = self.bb.get(NODE), self.bb.get(PAIR), self.bb.get(ANSWER)
+        person = self.bb.get(PERSON)
+        who = person.get("who") if isinstance(person, dict) else None
         if node is None or pair is None:
             log.error("learn: no node or pair on the blackboard")
             return Status.FAILURE
@@ -43,7 +45,13 @@ class Learn(Step):
         source = "none" if answer is None else answer.source
         room = s.room()
         s.memory.record_interaction(
-            tuple(node), tuple(pair), winner, source=source, strategy=s.strategy.name, room=room
+            tuple(node),
+            tuple(pair),
+            winner,
+            source=source,
+            strategy=s.strategy.name,
+            person=who,
+            room=room,
         )
         self.recorded += 1
         if answer is not None:

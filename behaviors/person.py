@@ -63,7 +63,8 @@ class WaitForPerson(Step):
         face = detection.nearest
         if face is None or face.distance_m > self.max_distance_m:
             return Status.RUNNING
-        self.bb.set(PERSON, {"distance_m": face.distance_m, "at": now}, overwrite=True)
+        who = s.participant()
+        self.bb.set(PERSON, {"distance_m": face.distance_m, "at": now, "who": who}, overwrite=True)
         s.robot.face.show("happy", 1)
         log.info("wait for person: someone at %.1f m", face.distance_m)
         return Status.SUCCESS

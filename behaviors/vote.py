@@ -20,7 +20,7 @@ from py_trees.common import Status
 
 from app.votes import Question
 from app.web.schema import publish_speech
-from behaviors.common import ANSWER, NODE, PAIR, Step, done_steps
+from behaviors.common import ANSWER, NODE, PAIR, PERSON, Step, done_steps
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ class AskForVote(Step):
 
     def on_start(self) -> None:
         s = self.s
-        node, pair = self.bb.get(NODE), self.bb.get(PAIR)
+        node, pair, person = self.bb.get(NODE), self.bb.get(PAIR), self.bb.get(PERSON)
         self._question = None
         if node is None or pair is None:
             return
@@ -54,6 +54,7 @@ class AskForVote(Step):
             labels=(s.table.label(first), s.table.label(second)),
             now=s.clock.now(),
             timeout_s=self.timeout_s,
+            audience_since=None if not isinstance(person, dict) else person.get("at"),
         )
         s.robot.voice.say(self.question)
         s.robot.face.show("thinking", 1)

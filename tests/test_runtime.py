@@ -267,3 +267,41 @@ def test_a_refused_start_records_no_run(tmp_path):
     rt.close()
     with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
         assert store.run_count() == runs + 1
+
+
+def _tip(rt) -> str | None:
+    tip = rt.root.tip()
+    return None if tip is None else tip.name
+
+
+@pytest.mark.parametrize("newcomer", [False, True])
+def test_only_the_person_who_watched_both_behaviours_votes_and_is_recorded(tmp_path, newcomer):
+    """Person 1 sits down and watches; with ``newcomer`` they leave as the second behaviour
+    starts and person 2 sits down half a second later. Person 2 saw half the show: their
+    answer must not be learned as a vote. The interaction names who watched."""
+    import dataclasses
+
+    from app.runtime import Runtime
+    from app.sim.people import SimPerson
+    from app.sim.world import SimWorld
+
+    world = SimWorld("6x5", gap_s=1.0, seed=0)
+    rt = Runtime.open(quick_config(0), "train", state_dir=tmp_path, world=world)
+    try:
+        first = SimPerson(1, 0.0, 1.2, 0.0, arrives=0.0, leaves=1e9, answer_delay_s=2.0)
+        world.schedule.people.append(first)
+        assert rt.run(until=lambda r: _tip(r) == "Perform second", seconds=900) == "until"
+        if newcomer:
+            now = rt.now
+            world.schedule.people[0] = dataclasses.replace(first, leaves=now)
+            second = SimPerson(2, 0.0, 1.5, 0.0, arrives=now + 0.5, leaves=1e9, answer_delay_s=2.0)
+            world.schedule.people.append(second)
+        assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=300) == "until"
+        (interaction,) = rt.memory.store.interactions()
+    finally:
+        rt.close()
+    assert interaction.person == "sim-person-1"
+    if newcomer:
+        assert interaction.winner is None and interaction.source == "none"
+    else:
+        assert interaction.winner in interaction.shown and interaction.source == "sim-person-1"

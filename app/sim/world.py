@@ -132,6 +132,13 @@ class SimWorld:
         """The person in front of the robot at ``now``."""
         return self.schedule.present_at(now)
 
+    def participant(self) -> str | None:
+        """Who sits in front of the robot now, as the store records it ("sim-person-3")."""
+        if self.robot is None:
+            return None
+        person = self.schedule.present_at(self.robot.clock.now())
+        return None if person is None else f"sim-person-{person.person_id}"
+
     @property
     def room_label(self) -> str:
         """The current room's label ("6x5"), as the store records it."""
