@@ -283,6 +283,10 @@ class CameraConfig:
     fps: float = field(default=15.0, metadata=_opt(_in_range(1, 120)))
     #: Horizontal field of view (Pi Camera Module v2: 62.2): turns face sizes into distances.
     hfov_deg: float = field(default=62.2, metadata=_opt(_in_range(1, 179)))
+    #: The simulated camera outside a simulated world (``affecta run`` against ``affecta
+    #: roomba-sim``) sees a person sitting this many metres away; None = nobody. In ``affecta
+    #: simulate`` the world's people are what it sees, and this is not used.
+    sim_person_m: float | None = field(default=None, metadata=_opt(_in_range(0.3, 10.0)))
 
 
 @dataclass(frozen=True)

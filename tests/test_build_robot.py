@@ -114,6 +114,26 @@ def test_the_world_model_can_put_a_person_in_view() -> None:
         assert seen.nearest.distance_m == pytest.approx(1.2, rel=0.25)
 
 
+@pytest.mark.parametrize("sim_person_m", [None, 1.4])
+def test_the_simulated_camera_on_a_real_base_sees_the_configured_stand_in(
+    tmp_path: Path, sim_person_m: float | None
+) -> None:
+    """``affecta run`` against ``affecta roomba-sim`` has no simulated world to bring people:
+    without a stand-in the robot waits for a person forever, and no button vote is asked for."""
+    camera = {"backend": "sim", "sim_person_m": sim_person_m}
+    robot = build_robot(real_base_config(str(tmp_path / "tty"), camera=camera))
+    try:
+        assert robot.sim is None and isinstance(robot.camera, SimCamera)
+        seen = robot.person.detect(robot.camera.read())  # (inline: the real clock's is a thread)
+    finally:
+        robot.close()
+    if sim_person_m is None:
+        assert not seen.present
+    else:
+        assert seen.present and seen.nearest is not None
+        assert seen.nearest.distance_m == pytest.approx(sim_person_m, rel=0.25)
+
+
 def test_sim_devices_share_the_room_and_the_clock() -> None:
     room = Room("green study", 3.0, 4.0, wall_hue=60, ambient_dbfs=-40.0)
     robot = build_robot(config_from_dict({"robot": {"sim": {"seed": 1}}}), room=room)

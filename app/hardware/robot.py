@@ -336,7 +336,7 @@ def _build_voice(config: Config, clock: Clock) -> Voice:
 
 
 def _build_camera(config: Config, clock: Clock, room: Room, scene: SimScene | None) -> Camera:
-    from app.hardware.camera import OpenCVCamera, SimCamera, SimScene
+    from app.hardware.camera import OpenCVCamera, PersonView, SimCamera, SimScene
 
     cfg = config.camera
     if _real(cfg.backend, config):
@@ -348,10 +348,12 @@ def _build_camera(config: Config, clock: Clock, room: Room, scene: SimScene | No
             hfov_deg=cfg.hfov_deg,
             clock=clock if not clock.is_virtual else None,
         )
+    if scene is None:  # no simulated world: only the configured stand-in, if any, sits there
+        scene = SimScene(None if cfg.sim_person_m is None else PersonView(cfg.sim_person_m))
     return SimCamera(
         room,
         clock,
-        scene=scene if scene is not None else SimScene(),
+        scene=scene,
         width=cfg.width,
         height=cfg.height,
         hfov_deg=cfg.hfov_deg,
