@@ -27,6 +27,11 @@ if TYPE_CHECKING:
 
 #: Move kinds of the shared pattern: sizes in mm (forward/backward) or degrees (turn).
 MOVE_KINDS = ("forward", "backward", "turn")
+#: Bounds of the pattern, at scale 1: a behaviour is shown to a person sitting 1-2 m away,
+#: so a longer move is a typo (50000 for 500) that would drive the robot into the walls.
+MAX_MOVES = 32
+MAX_MOVE_MM = 1000
+MAX_TURN_DEG = 720
 #: The Open Interface song limits: 16 notes, MIDI 31..127 (0 = rest), durations 1..255 / 64 s.
 MAX_SONG_NOTES = 16
 N_BEHAVIORS = MAX_INTENSITY + 1
@@ -98,6 +103,22 @@ class BehaviorTable:
         """How people see a behaviour named: ``"2 lively"``."""
         return f"{intensity} {self[intensity].name}"
 
+    def capped_by(self, speed_limit_mm_s: int) -> list[BehaviorSpec]:
+        """The moving behaviours that ask for more than ``speed_limit_mm_s`` (``[robot]``):
+        the driver caps them, so they would drive at the limit, not as the table says."""
+        return [b for b in self.behaviors if b.moves and b.speed_mm_s > speed_limit_mm_s]
+
+    def speed_cap_note(self, speed_limit_mm_s: int) -> str | None:
+        """What :meth:`capped_by` finds, as one sentence for the log and ``affecta doctor``."""
+        capped = self.capped_by(speed_limit_mm_s)
+        if not capped:
+            return None
+        which = ", ".join(f"{self.label(b.intensity)} ({b.speed_mm_s} mm/s)" for b in capped)
+        return (
+            f"{which} will drive at [robot] speed_limit_mm_s = {speed_limit_mm_s}, not at "
+            "the table's speed: raise the limit or lower the speed to tell them apart"
+        )
+
     def scaled_moves(self, intensity: int) -> tuple[Move, ...]:
         """The pattern's moves at this behaviour's scale (empty when it does not move)."""
         spec = self[intensity]
@@ -156,6 +177,12 @@ def parse_behavior_table(data: Mapping[str, Any], source: str = "<dict>") -> Beh
     pattern = r.table(data, "pattern")
     r.keys(pattern, "pattern", {"moves"})
     moves_data = r.array(pattern, "moves", "pattern")
+    if not 1 <= len(moves_data) <= MAX_MOVES:
+        r.fail(
+            "pattern.moves",
+            f"needs 1..{MAX_MOVES} moves (intensity 0 stays put through its movement_scale), "
+            f"got {len(moves_data)}",
+        )
     moves = []
     for i, m in enumerate(moves_data):
         where = f"pattern.moves[{i}]"
@@ -166,8 +193,15 @@ def parse_behavior_table(data: Mapping[str, Any], source: str = "<dict>") -> Beh
         if kind not in MOVE_KINDS:
             r.fail(f"{where}.kind", f"must be one of {', '.join(MOVE_KINDS)}; got {kind!r}")
         size = r.number(m, "size", where)
-        if kind != "turn" and size < 0:
-            r.fail(f"{where}.size", f"a {kind} move needs a size >= 0 mm, got {size:g}")
+        if kind != "turn" and not 0 <= size <= MAX_MOVE_MM:
+            r.fail(
+                f"{where}.size", f"a {kind} move needs a size of 0..{MAX_MOVE_MM} mm, got {size:g}"
+            )
+        if kind == "turn" and not -MAX_TURN_DEG <= size <= MAX_TURN_DEG:
+            r.fail(
+                f"{where}.size",
+                f"a turn needs a size of -{MAX_TURN_DEG}..{MAX_TURN_DEG} degrees, got {size:g}",
+            )
         moves.append(Move(kind, size))
     specs_data = r.array(data, "behavior", "")
     if len(specs_data) != N_BEHAVIORS:

@@ -554,6 +554,8 @@ def _type_name(tp: Any) -> str:
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
             return f"an array of {_type_name(args[0]).split(' ', 1)[-1]}s"
+        if len(set(args)) == 1:  # tuple[float, float]: "an array of 2 numbers"
+            return f"an array of {len(args)} {_type_name(args[0]).split(' ', 1)[-1]}s"
         return "an array of " + ", ".join(_type_name(a) for a in args)
     if origin in (dict, Mapping):
         return "a table"

@@ -531,7 +531,9 @@ def check_behavior_table(config: Config) -> Check:
             name, False, str(exc), "edit that entry (app/data/behaviors.toml explains each)"
         )
     source = config.tree.behaviors_file or "built-in"
-    return Check(name, True, f"{source}: intensities 0..{len(table) - 1}")
+    detail = f"{source}: intensities 0..{len(table) - 1}"
+    capped = table.speed_cap_note(config.robot.speed_limit_mm_s)
+    return Check(name, True, detail if capped is None else f"{detail}; warning: {capped}")
 
 
 def check_plugins(config: Config) -> Check:

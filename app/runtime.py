@@ -346,6 +346,8 @@ class Runtime:
         root = create_tree(config, mode)  # checks the mode before anything is opened
         check_unique_names(root)  # (a tree a researcher built or patched in, too)
         table = configured_behavior_table(config)
+        if (capped := table.speed_cap_note(config.robot.speed_limit_mm_s)) is not None:
+            log.warning("behaviour table %s: %s", table.source, capped)
         plugins = load_plugins(config)
         attributes = plugins.enabled
         factory = new_map_factory(config, plugins)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -134,6 +135,50 @@ def _table(**change):
 def test_a_bad_table_is_refused_naming_the_entry(change, message):
     with pytest.raises(BehaviorTableError, match=message):
         parse_behavior_table(_table(**change), "behaviors.toml")
+
+
+def _pattern(moves):
+    data = _table()
+    data["pattern"]["moves"] = moves
+    return data
+
+
+@pytest.mark.parametrize(
+    ("moves", "message"),
+    [
+        ([], r"pattern\.moves: needs 1\.\.32 moves"),
+        ([{"kind": "forward", "size": 50000}], r"moves\[0\]\.size: a forward move needs a size of"),
+        ([{"kind": "turn", "size": 45}, {"kind": "backward", "size": -5}], r"moves\[1\]\.size"),
+        ([{"kind": "turn", "size": -900}], r"moves\[0\]\.size: a turn needs a size of -720"),
+    ],
+)
+def test_a_pattern_that_cannot_be_shown_to_a_person_is_refused(moves, message):
+    """An empty pattern would make every intensity stand still; a 50 m move (a typo for
+    500) would drive the robot into the walls in front of the person."""
+    with pytest.raises(BehaviorTableError, match=message):
+        parse_behavior_table(_pattern(moves), "behaviors.toml")
+    assert parse_behavior_table(_pattern([{"kind": "forward", "size": 1000}]), "b.toml")
+
+
+def test_a_speed_over_the_robots_limit_is_warned_about(tmp_path, caplog):
+    """The driver caps every wheel at ``[robot] speed_limit_mm_s``: a behaviour asking for
+    more drives at the limit, like its faster neighbour, and the researcher must be told."""
+    from tree_fixtures import open_runtime, quick_config
+
+    from app.behavior_table import load_behavior_table
+
+    table = load_behavior_table(None)
+    fastest = max(b.speed_mm_s for b in table.behaviors if b.moves)
+    assert table.speed_cap_note(fastest) is None
+    note = table.speed_cap_note(fastest - 1)
+    assert note is not None and f"({fastest} mm/s)" in note
+    config = quick_config(0)
+    limited = dataclasses.replace(
+        config, robot=dataclasses.replace(config.robot, speed_limit_mm_s=fastest - 1)
+    )
+    with caplog.at_level("WARNING", logger="app.runtime"):
+        open_runtime(tmp_path, "explore", config=limited, people=0).close()
+    assert any(f"speed_limit_mm_s = {fastest - 1}" in r.getMessage() for r in caplog.records)
 
 
 def test_a_missing_file_is_a_clear_error(tmp_path):

@@ -4,6 +4,7 @@ naming the key, exit status 2, and nothing written to the robot's store."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 
@@ -36,6 +37,24 @@ def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):
     with pytest.raises(ConfigError) as info:
         config_from_dict(data, "robot.toml")
     assert info.value.key == key
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (
+            {"learning": {"prior": [1.0]}},
+            "learning.prior: expected an array of 2 numbers, got [1.0]",
+        ),
+        (
+            {"web": {"face_addresses": "10.0.0.5"}},
+            "web.face_addresses: expected an array of strings",
+        ),
+    ],
+)
+def test_a_wrong_array_says_what_array_was_expected(data, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        config_from_dict(data)
 
 
 def _write(tmp_path, text):
