@@ -359,6 +359,14 @@ def _pairing_token(value: Any) -> str | None:
     return None
 
 
+def _factory_name(value: Any) -> str | None:
+    import re
+
+    if re.fullmatch(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*", value):
+        return None
+    return f'must be "package.module:function", got {value!r}'
+
+
 def _ip_addresses(value: Any) -> str | None:
     import ipaddress
 
@@ -484,6 +492,9 @@ class TreeConfig:
     #: The behaviour table (movement, gesture, face, audio per intensity); None = built-in.
     #: A relative path is read from the config file's directory.
     behaviors_file: str | None = None
+    #: A researcher's own trees: ``"package.module:function"``, called as function(config,
+    #: mode) for each mode's root (trees/build.py); None = the paper's trees.
+    factory: str | None = field(default=None, metadata=_opt(_factory_name))
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 

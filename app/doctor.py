@@ -536,6 +536,21 @@ def check_behavior_table(config: Config) -> Check:
     return Check(name, True, detail if capped is None else f"{detail}; warning: {capped}")
 
 
+def check_trees(config: Config) -> Check:
+    """Every mode's tree builds: the paper's, or ``[tree] factory``'s, guarded and named."""
+    from app.modes import MODES
+    from trees import TreeError, build_tree
+
+    name = "trees"
+    try:
+        sizes = [sum(1 for _ in build_tree(config, mode).iterate()) for mode in MODES]
+    except TreeError as exc:
+        return Check(name, False, str(exc), "fix that tree function (docs/testing-trees.md)")
+    source = config.tree.factory or "the paper's"
+    shown = ", ".join(f"{mode} {n} nodes" for mode, n in zip(MODES, sizes, strict=True))
+    return Check(name, True, f"{source}: {shown}")
+
+
 def check_plugins(config: Config) -> Check:
     """Every attribute plugin loads, and the config's ``[attributes.NAME]`` sections match."""
     from app.config import ConfigError
@@ -601,6 +616,7 @@ def run_checks(
         _guarded("voice", lambda: check_voice(config, play=speak)),
         _guarded("state dir", lambda: check_state_dir(config, state)),
         _guarded("behaviour table", lambda: check_behavior_table(config)),
+        _guarded("trees", lambda: check_trees(config)),
         _guarded("plugins", lambda: check_plugins(config)),
     ]
     return checks

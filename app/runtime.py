@@ -1,6 +1,6 @@
 """The robot loop: tick the tree, let time pass, poll the robot, step the world, repeat.
 
-One :class:`Runtime` owns a running robot: the tree of the chosen mode (:func:`trees.create_tree`),
+One :class:`Runtime` owns a running robot: the tree of the chosen mode (:func:`trees.build_tree`),
 the hardware (:func:`app.hardware.build_robot`), the journaled map (:class:`app.memory.Memory`,
 resumed from the store, so what was learned survives a restart), the vote box and its sources,
 the event hub for the live pages, and in simulation the :class:`~app.sim.world.SimWorld`.
@@ -334,7 +334,7 @@ class Runtime:
         from app.plugins import load_plugins
         from app.store import Store, store_path
         from behaviors.common import Services
-        from trees import check_unique_names, create_tree
+        from trees import build_tree
 
         simulated = config.robot.backend == "sim"
         if simulated and world is None:
@@ -343,8 +343,7 @@ class Runtime:
             )
         if not simulated and world is not None:
             raise ValueError("a SimWorld only goes with a simulated robot (robot.backend = 'sim')")
-        root = create_tree(config, mode)  # checks the mode before anything is opened
-        check_unique_names(root)  # (a tree a researcher built or patched in, too)
+        root = build_tree(config, mode)  # checks the mode and the tree before anything opens
         table = configured_behavior_table(config)
         if (capped := table.speed_cap_note(config.robot.speed_limit_mm_s)) is not None:
             log.warning("behaviour table %s: %s", table.source, capped)

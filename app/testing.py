@@ -1,4 +1,5 @@
-"""The plugin author's test kit: run a sampler against the simulated robot in a given room.
+"""The test kits: a plugin author's (run a sampler against the simulated robot in a room) and
+a tree author's (the whole app on the simulated robot, ticked in virtual time).
 
 A plugin's tests should be a few lines::
 
@@ -14,13 +15,31 @@ sampler exactly as the app does (through :class:`app.sampling.SampleRun`: budget
 fault containment included) with the runtime's loop in virtual time (advance the clock, poll
 the robot, poll the sampler), and returns the readings. Nothing sleeps: a minute of simulated
 measuring takes well under a second.
+
+A tree's tests drive the real tree, store and driver tick by tick::
+
+    from app.testing import open_runtime, run_until, statuses
+
+    def test_a_cliff_while_performing_stops_the_wheels(tmp_path):
+        rt = open_runtime(tmp_path, "train")
+        try:
+            run_until(rt, "the show", lambda r: statuses(r)["Perform first"] == "RUNNING")
+            rt.robot.sim.roomba.set_cliff("front_left")
+            rt.step()
+            assert rt.robot.sim.roomba.wheel_velocities == (0, 0)
+        finally:
+            rt.close()
+
+``examples/affecta-my-tree`` is a worked example: a changed tree (``[tree] factory``) and its
+tests.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from app.clock import VirtualClock
 from app.config import Config, config_from_dict
@@ -29,6 +48,9 @@ from app.hardware.camera import PersonView
 from app.plugins import load_plugins
 from app.sampling import Attribute, Reading, Sample, SampleRun
 from app.sim.room import Room, room_from_label
+
+if TYPE_CHECKING:
+    from app.runtime import Runtime
 
 log = logging.getLogger(__name__)
 
@@ -174,11 +196,85 @@ def run_sampler(
     return readings
 
 
+# --------------------------------------------------------------------------------------------
+# The tree author's kit: the whole app (the real tree, store and driver) on the simulated robot
+
+
+def quick_config(seed: int = 0, **sections: Any) -> Config:
+    """A fully simulated, seeded config whose rounds are short, for tree-tick tests.
+
+    Only time of drive is measured (audio level and room colour are off), a person is
+    waited for 20 s and a vote 15 s. ``sections`` are merged over that, section by section
+    (``quick_config(3, tree={"vote_timeout_s": 5}, learning={"strategy": "paper"})``).
+    """
+    data: dict[str, Any] = {
+        "attributes": {"audio_level": {"enabled": False}, "room_colour": {"enabled": False}},
+        "tree": {"person_timeout_s": 20.0, "vote_timeout_s": 15.0, "look_interval_s": 0.5},
+        "runtime": {"seed": seed},
+        "map": {"seed": seed},
+        "person": {"frame_width": 400},
+    }
+    for name, section in sections.items():
+        data[name] = {**data.get(name, {}), **section}
+    return sim_config(seed, **data)
+
+
+def open_runtime(
+    state: str | Path,
+    mode: str = "train",
+    *,
+    config: Config | None = None,
+    room: str = "2x3",
+    people: int = 1,
+    no_answer: float = 0.0,
+    seed: int = 0,
+) -> Runtime:
+    """The app's :class:`~app.runtime.Runtime` for ``mode``, with its store in ``state``, in
+    ``room`` with ``people`` simulated people (the first arrives within seconds; each sits
+    1-2 m away; a share ``no_answer`` never answers). Tick it with ``rt.step()`` or
+    :func:`run_until`; close it when done. The tree is the config's (``[tree] factory``)."""
+    from app.runtime import Runtime
+    from app.sim.world import SimWorld
+
+    cfg = config if config is not None else quick_config(seed)
+    world = SimWorld(room, gap_s=1.0, no_answer=no_answer, seed=seed)
+    rt = Runtime.open(cfg, mode, state_dir=Path(state), world=world)
+    world.add_people(people, start=0.0)
+    return rt
+
+
+def run_until(
+    rt: Runtime, what: str, until: Callable[[Runtime], bool], seconds: float = 900.0
+) -> None:
+    """Tick ``rt`` until ``until(rt)`` holds; AssertionError naming ``what`` (and where the
+    tree was) if ``seconds`` of simulated time pass first."""
+    if rt.run(until=until, seconds=seconds, handle_signals=False) != "until":
+        raise AssertionError(
+            f"{what}: not within {seconds:g} simulated s (the tree is at {tip_name(rt)!r})"
+        )
+
+
+def tip_name(rt: Runtime) -> str | None:
+    """The name of the behaviour the last tick ended at (py_trees' ``tip()``), if any."""
+    tip = rt.root.tip()
+    return None if tip is None else tip.name
+
+
+def statuses(rt: Runtime) -> dict[str, str]:
+    """Every behaviour's status by name, now ("RUNNING", "SUCCESS", "FAILURE", "INVALID")."""
+    return {n.name: n.status.name for n in rt.root.iterate()}
+
+
 __all__ = [
     "DEFAULT_TICK_S",
     "as_attribute",
     "measure",
+    "open_runtime",
+    "quick_config",
     "run_sampler",
+    "run_until",
     "sim_config",
     "simulated_robot",
+    "statuses",
+    "tip_name",
 ]

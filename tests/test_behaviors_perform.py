@@ -70,10 +70,10 @@ def test_movement_grows_with_intensity_and_everything_stops_at_the_end():
 def test_perform_behaviour_terminate_is_idempotent_and_stops_the_wheels():
     import numpy as np
     import py_trees
-    from tree_fixtures import quick_config
 
     from app.events import EventHub
     from app.learning import make_strategy
+    from app.testing import quick_config
     from app.votes import VoteBox
     from behaviors.common import PAIR, Services
     from behaviors.perform import PerformBehaviour
@@ -163,9 +163,8 @@ def test_a_pattern_that_cannot_be_shown_to_a_person_is_refused(moves, message):
 def test_a_speed_over_the_robots_limit_is_warned_about(tmp_path, caplog):
     """The driver caps every wheel at ``[robot] speed_limit_mm_s``: a behaviour asking for
     more drives at the limit, like its faster neighbour, and the researcher must be told."""
-    from tree_fixtures import open_runtime, quick_config
-
     from app.behavior_table import load_behavior_table
+    from app.testing import open_runtime, quick_config
 
     table = load_behavior_table(None)
     fastest = max(b.speed_mm_s for b in table.behaviors if b.moves)

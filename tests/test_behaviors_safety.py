@@ -7,9 +7,9 @@ import dataclasses
 import math
 
 import pytest
-from tree_fixtures import open_runtime, quick_config, statuses
 
 from app.hardware.sim_roomba import Pose
+from app.testing import open_runtime, quick_config, statuses
 
 PERFORMING = ("Perform first", "Perform second")
 

@@ -9,11 +9,11 @@ import subprocess
 import sys
 
 import pytest
-from tree_fixtures import open_runtime
 
 from app.cli import main
 from app.config import ConfigError, config_from_dict
 from app.store import Store, store_path
+from app.testing import open_runtime
 
 
 @pytest.mark.parametrize(
@@ -125,10 +125,9 @@ def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):
 def test_resuming_a_map_without_a_now_enabled_attribute_says_how_to_extend_it(tmp_path):
     import dataclasses
 
-    from tree_fixtures import quick_config
-
     from app.config import AttributeConfig
     from app.map_attributes import MapLayoutError
+    from app.testing import quick_config
 
     state = tmp_path / "state"
     open_runtime(state, "explore", people=0).close()  # time of drive only

@@ -81,6 +81,7 @@ def test_json_lists_every_check(capsys):
         "voice",
         "state dir",
         "behaviour table",
+        "trees",
         "plugins",
     ]
     assert all(c["ok"] and c["detail"] and set(c) == {"name", "ok", "detail", "fix"} for c in data)
@@ -99,7 +100,7 @@ def test_missing_port_fails_with_the_by_id_and_dialout_fix(tmp_path, capsys):
     assert line_of(lines, "stop guard").startswith("✗ stop guard: not tried")
     # The devices that are fine still get checked and pass.
     assert line_of(lines, "camera").startswith("✓") and line_of(lines, "plugins").startswith("✓")
-    assert lines[-1] == "3 of 10 check(s) failed"
+    assert lines[-1] == "3 of 11 check(s) failed"
     assert "Traceback" not in err
 
 

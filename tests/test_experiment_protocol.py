@@ -223,9 +223,8 @@ def test_each_session_makes_its_own_random_choices(tmp_path):
 def test_the_trees_randomness_is_not_the_maps_nor_the_peoples(tmp_path):
     """One --seed seeds the map's initial vectors, the people and the tree: each must draw
     its own numbers, not the same stream."""
-    from tree_fixtures import open_runtime, quick_config
-
     from app.runtime import TREE_STREAM
+    from app.testing import open_runtime, quick_config
 
     seed = 12
     tree = np.random.default_rng([seed, TREE_STREAM]).random(8)

@@ -72,7 +72,7 @@ def test_an_out_that_cannot_be_a_directory_is_one_clear_line(state, tmp_path, wh
 @pytest.fixture(scope="module")
 def explored(tmp_path_factory):
     """A store of two simulated minutes of exploring: a map, and no vote yet."""
-    from tree_fixtures import open_runtime
+    from app.testing import open_runtime
 
     state = tmp_path_factory.mktemp("explored") / "state"
     rt = open_runtime(state, "explore", people=0)
@@ -92,7 +92,7 @@ def test_the_summary_line_of_a_room_without_votes_says_so(explored, tmp_path, ca
 def test_captions_describe_the_stores_own_map_and_draw_no_paper_markers(tmp_path):
     import dataclasses
 
-    from tree_fixtures import open_runtime, quick_config
+    from app.testing import open_runtime, quick_config
 
     config = quick_config()
     config = dataclasses.replace(config, map=dataclasses.replace(config.map, rows=4, cols=6))

@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 import pytest
-from tree_fixtures import open_runtime, quick_config
 
 from app.runtime import read_transitions
 from app.store import Store, store_path
+from app.testing import open_runtime, quick_config
 
 
 def _first(transitions, node, to):

@@ -59,7 +59,7 @@ def test_validation_at_a_node_without_votes_measures_again_instead_of_failing_ev
     measure again (one warning per round), not fail the same step on every tick."""
     import logging
 
-    from tree_fixtures import open_runtime
+    from app.testing import open_runtime
 
     rt = open_runtime(tmp_path, "validate")
     try:
@@ -74,50 +74,68 @@ def test_validation_at_a_node_without_votes_measures_again_instead_of_failing_ev
         rt.close()
 
 
-def _with_two_speeches(config: Config, names: tuple[str, str]) -> py_trees.behaviour.Behaviour:
-    """The train tree with a sentence after Pick candidates and another after Learn, as a
-    researcher adds them: behaviours named ``names``."""
-    from behaviors.speech import Speak
+SPEECHES = """
+from behaviors.speech import Speak
+from trees import create_tree, find_node
 
-    root = create_tree(config, "train")
-    task = root.children[1]
-    first = next(i for i, c in enumerate(task.children) if c.name == "Pick candidates")
-    task.insert_child(Speak("Let me think about the room.", name=names[0]), first + 1)
-    learn = next(i for i, c in enumerate(task.children) if c.name == "Learn")
-    task.insert_child(Speak("I have written that down.", name=names[1]), learn + 1)
+
+def _with(config, mode, names):
+    # the train tree with a sentence after Pick candidates and another after Learn, as a
+    # researcher adds them: behaviours named ``names``
+    root = create_tree(config, mode)
+    if mode == "train":
+        task = find_node(root, "Train round")
+        after = task.children.index(find_node(root, "Pick candidates"))
+        task.insert_child(Speak("Let me think about the room.", name=names[0]), after + 1)
+        after = task.children.index(find_node(root, "Learn"))
+        task.insert_child(Speak("I have written that down.", name=names[1]), after + 1)
     return root
 
 
+def same_names(config, mode):
+    return _with(config, mode, ("Speak", "Speak"))
+
+
+def own_names(config, mode):
+    return _with(config, mode, ("Say thinking", "Say noted"))
+"""
+
+
+@pytest.fixture()
+def speeches(tmp_path, monkeypatch):
+    import sys
+
+    (tmp_path / "speeches.py").write_text(SPEECHES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield
+    sys.modules.pop("speeches", None)
+
+
 def test_a_tree_with_two_behaviours_of_one_name_is_refused_before_anything_opens(
-    tmp_path, monkeypatch
+    tmp_path, speeches
 ):
     """A round remembers its steps by name: a second ``Speak`` would be taken as done and
     never say its sentence. The tree is refused, naming the name, and no run is recorded."""
-    from tree_fixtures import open_runtime, quick_config
+    from app.testing import open_runtime, quick_config
+    from trees import TreeError, build_tree, check_unique_names
 
-    import trees
-    from trees import check_unique_names
+    config = quick_config(0, tree={"factory": "speeches:same_names"})
+    import speeches as module
 
-    config = quick_config(0)
-    tree = _with_two_speeches(config, ("Speak", "Speak"))
     with pytest.raises(ValueError, match=r"sharing a name: 'Speak' \(2x\)"):
-        check_unique_names(tree)
-    monkeypatch.setattr(
-        trees, "create_tree", lambda cfg, mode: _with_two_speeches(cfg, ("Speak", "Speak"))
-    )
-    with pytest.raises(ValueError, match="'Speak'"):
-        open_runtime(tmp_path, "train", config=config)
-    assert not (tmp_path / "affecta.db").exists()
+        check_unique_names(module.same_names(config, "train"))
+    with pytest.raises(TreeError, match="'Speak'"):
+        build_tree(config, "train")
+    with pytest.raises(TreeError, match="'Speak'"):
+        open_runtime(tmp_path / "state", "train", config=config)
+    assert not (tmp_path / "state").exists()
 
 
-def test_two_behaviours_with_their_own_names_both_run_each_round(tmp_path, monkeypatch):
-    from tree_fixtures import open_runtime, quick_config
+def test_two_behaviours_with_their_own_names_both_run_each_round(tmp_path, speeches):
+    from app.testing import open_runtime, quick_config
 
-    import trees
-
-    names = ("Say thinking", "Say noted")
-    monkeypatch.setattr(trees, "create_tree", lambda cfg, mode: _with_two_speeches(cfg, names))
-    rt = open_runtime(tmp_path, "train", config=quick_config(0))
+    config = quick_config(0, tree={"factory": "speeches:own_names"})
+    rt = open_runtime(tmp_path / "state", "train", config=config)
     try:
         rt.run(until=lambda r: r.counts.rounds >= 2, seconds=1200)
         said = [u.text for u in rt.robot.voice.said]

@@ -8,9 +8,8 @@ from __future__ import annotations
 import os
 import signal
 
-from tree_fixtures import open_runtime
-
 from app.store import Store, store_path
+from app.testing import open_runtime
 
 
 def _tip(rt):

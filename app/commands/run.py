@@ -45,6 +45,7 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     from app.runtime import Runtime
     from app.vote_sources import RoombaButtonVoter, TerminalVoter
     from app.votes import VoteBox
+    from trees import TreeError
 
     config = config_from_args(args)
     if config.robot.backend != "roomba":
@@ -65,7 +66,7 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
         rt = Runtime.open(
             config, args.mode, state_dir=state, votebox=votebox, sources=sources, room=args.room
         )
-    except (HardwareError, StoreError, MapMismatchError, BehaviorTableError) as exc:
+    except (HardwareError, StoreError, MapMismatchError, BehaviorTableError, TreeError) as exc:
         raise UserError(str(exc)) from None
     try:  # (nothing that can be interrupted between the open and this try)
         if args.votes in ("buttons", "both"):

@@ -100,6 +100,7 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     from app.memory import MapMismatchError
     from app.runtime import Runtime
     from app.sim.world import SimWorld
+    from trees import TreeError
 
     config = simulation_config(config_from_args(args), args)
     try:
@@ -113,7 +114,7 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     web = None
     try:
         rt = Runtime.open(config, args.mode, state_dir=state, world=world)
-    except (StoreError, MapMismatchError, BehaviorTableError, HardwareError) as exc:
+    except (StoreError, MapMismatchError, BehaviorTableError, HardwareError, TreeError) as exc:
         raise UserError(str(exc)) from None
     try:  # (nothing that can be interrupted between the open and this try)
         if args.pace is not None and not args.pace > 0:

@@ -22,12 +22,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _tree(args: argparse.Namespace) -> int:
     from app.behavior_table import BehaviorTableError, configured_behavior_table
-    from trees import create_tree, render_tree
+    from trees import TreeError, build_tree, render_tree
 
     config = config_from_args(args)
     try:  # (the table is what an edited config most often gets wrong; run would refuse it)
         configured_behavior_table(config)
     except BehaviorTableError as exc:
         raise UserError(str(exc)) from None
-    print(render_tree(create_tree(config, args.mode), args.format), end="")
+    try:
+        root = build_tree(config, args.mode)
+    except TreeError as exc:
+        raise UserError(str(exc)) from None
+    print(render_tree(root, args.format), end="")
     return 0

@@ -1,0 +1,127 @@
+"""The tree a run ticks: the paper's (:func:`trees.create_tree`) or a researcher's own.
+
+``[tree] factory = "package.module:function"`` names a function called as
+``function(config, mode)`` that returns the root of the ``mode`` tree; ``affecta tree``,
+``simulate``, ``run`` and ``experiment`` then all use it, and the store records the name
+with each run's config. The usual way to write one is to start from the paper's tree and
+change it::
+
+    from behaviors.speech import Speak
+    from trees import create_tree, find_node
+
+    def create_my_tree(config, mode):
+        root = create_tree(config, mode)
+        if mode == "train":
+            task = find_node(root, "Train round")
+            after = task.children.index(find_node(root, "Pick candidates"))
+            task.insert_child(Speak("Let me think about the room.", name="Say thinking"), after + 1)
+        return root
+
+Whatever it returns is checked before anything is opened (:func:`check_guarded`,
+:func:`~trees.factory.check_unique_names`): the safety guard must stay at the top, where it
+pre-empts whatever runs, and every behaviour needs its own name. Building a new task from
+scratch, wrap it with :func:`guarded`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import py_trees
+
+from app import modes
+from app.config import Config
+from behaviors.safety import SafetyGuard
+from trees.factory import check_unique_names, create_tree
+
+#: What ``[tree] factory`` names: ``function(config, mode) -> root``.
+TreeFactory = Callable[[Config, str], py_trees.behaviour.Behaviour]
+
+
+class TreeError(ValueError):
+    """A tree a run cannot use: the factory cannot be loaded, fails, or builds an unsafe tree."""
+
+
+def guarded(task: py_trees.behaviour.Behaviour, mode: str) -> py_trees.behaviour.Behaviour:
+    """``task`` under the reactive root every tree has: a Selector without memory whose first
+    child is the safety guard, so a bump, cliff, wheel drop or stale link pre-empts the task
+    (stopping its running behaviour) every tick, and the task resumes once the robot is clear.
+    End ``task`` with :class:`behaviors.common.FinishRound` so each pass measures anew."""
+    return py_trees.composites.Selector(
+        name=f"Affecta ({mode})", memory=False, children=[SafetyGuard(), task]
+    )
+
+
+def find_node(root: py_trees.behaviour.Behaviour, name: str) -> Any:
+    """The behaviour called ``name`` in ``root``'s tree; LookupError listing the names."""
+    for node in root.iterate():
+        if node.name == name:
+            return node
+    names = ", ".join(repr(n.name) for n in root.iterate())
+    raise LookupError(f"no behaviour named {name!r} in the tree; it has {names}")
+
+
+def check_guarded(root: py_trees.behaviour.Behaviour, where: str = "the tree") -> None:
+    """Refuse a root that is not a memoryless Selector with a :class:`SafetyGuard` first.
+
+    The driver stops the wheels by itself on a hazard, but only the guard makes the tree
+    stop the behaviour that drives, back off and turn away before the task goes on; a tree
+    without it would drive straight back into the wall or over the cliff edge.
+    """
+    first = root.children[0] if root.children else None
+    if (
+        isinstance(root, py_trees.composites.Selector)
+        and not root.memory
+        and isinstance(first, SafetyGuard)
+    ):
+        return
+    raise TreeError(
+        f"{where}: the root must be a Selector with memory=False whose first child is the "
+        f"SafetyGuard (trees.guarded(task, mode) builds one); got {type(root).__name__} "
+        f"{root.name!r} with first child {None if first is None else first.name!r}"
+    )
+
+
+def load_factory(spec: str) -> TreeFactory:
+    """The function ``"package.module:function"`` names; TreeError saying what is wrong."""
+    where = f"tree.factory = {spec!r}"
+    module_name, _, attribute = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # (an ImportError, or whatever the module raised on import)
+        raise TreeError(f"{where}: cannot import {module_name}: {exc}") from exc
+    factory: Any = module
+    for part in attribute.split("."):
+        factory = getattr(factory, part, None)
+        if factory is None:
+            raise TreeError(f"{where}: {module_name} has no {attribute}")
+    if not callable(factory):
+        raise TreeError(f"{where}: {attribute} is not a function")
+    return factory
+
+
+def build_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
+    """The ``mode`` tree the config asks for (``[tree] factory``, else the paper's), checked."""
+    if mode not in modes.MODES:
+        raise ValueError(f"unknown mode {mode!r}; the modes are {', '.join(modes.MODES)}")
+    spec = config.tree.factory
+    if spec is None:
+        return create_tree(config, mode)
+    factory = load_factory(spec)
+    where = f"tree.factory = {spec!r} ({mode} tree)"
+    try:
+        root = factory(config, mode)
+    except TreeError:
+        raise
+    except Exception as exc:
+        raise TreeError(f"{where}: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(root, py_trees.behaviour.Behaviour):
+        raise TreeError(f"{where}: returned {type(root).__name__}, not a py_trees behaviour")
+    check_guarded(root, where)
+    try:
+        check_unique_names(root)
+    except ValueError as exc:
+        raise TreeError(f"{where}: {exc}") from None
+    return root
