@@ -203,3 +203,44 @@ def test_a_forked_child_does_not_keep_the_guard_waiting():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_an_app_killed_while_the_guard_arms_still_gets_the_robot_stopped():
+    """The app died before it read "armed" (a SIGKILL 0.6 s after start): the guard's
+    "armed" meets a closed pipe. It must still send the stop, and say nothing else."""
+    import subprocess
+    import sys
+
+    from app.hardware.stop_guard import GUARD_PROGRAM
+
+    master, slave = os.openpty()
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # nobody will read "armed"
+    try:
+        tty.setraw(slave)
+        stop = stop_sequence()
+        guard = subprocess.Popen(
+            [sys.executable, "-c", GUARD_PROGRAM, os.ttyname(slave), "115200", "0", stop.hex()],
+            stdin=subprocess.PIPE,
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+        )
+        os.close(write_end)
+        write_end = -1
+        assert guard.stdin is not None
+        guard.stdin.close()  # the app is gone
+        guard.wait(timeout=10)
+        assert guard.stderr is not None
+        err = guard.stderr.read()
+        got = b""
+        while select.select([master], [], [], 0.2)[0]:
+            got += os.read(master, 4096)
+        assert got == stop
+        assert guard.returncode == 0, err
+        text = err.decode()
+        assert "stop sent" in text and "Traceback" not in text and "Exception ignored" not in text
+    finally:
+        if write_end >= 0:
+            os.close(write_end)
+        os.close(master)
+        os.close(slave)

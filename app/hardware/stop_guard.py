@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 #: killed as soon as its main process has died). A write that fails on the open port (the
 #: adapter was unplugged and came back) is tried once more on a freshly opened one.
 GUARD_PROGRAM = r"""
-import signal, sys
+import os, signal, sys
 signal.signal(signal.SIGINT, signal.SIG_IGN)
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
 url, baudrate, hold_rts = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
@@ -56,8 +56,11 @@ try:
 except Exception as exc:
     sys.stdout.write(f"cannot open {url}: {exc}\n")
     sys.exit(1)
-sys.stdout.write("armed\n")
-sys.stdout.flush()
+try:
+    sys.stdout.write("armed\n")
+    sys.stdout.flush()
+except OSError:  # the app died before it read this: send the stop anyway (one is never wrong)
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # (and no "Exception ignored" at exit)
 word = sys.stdin.buffer.read()
 if word == b"bye":
     sys.exit(0)
