@@ -16,6 +16,7 @@ old directory stays the full record (every measurement and vote) of what was lea
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -28,7 +29,7 @@ import numpy as np
 from app.config import Config, ConfigError, config_to_dict
 from app.context_map import ContextMap
 from app.plugins import Plugins
-from app.sampling import Attribute
+from app.sampling import DEFAULT_BUDGET_S, Attribute, Unavailable
 from app.store import Store, StoreError, store_path
 
 log = logging.getLogger(__name__)
@@ -133,6 +134,62 @@ class MapLayoutError(StoreError):
     def __init__(self, mismatch: AttributeMismatch, state_dir: str | os.PathLike[str]) -> None:
         self.mismatch = mismatch
         super().__init__(mismatch.message(state_dir))
+
+
+def with_unavailable_stand_ins(
+    plugins: Plugins, layout: tuple[Sequence[str], Sequence[float]] | None
+) -> Plugins:
+    """``plugins``, with a stand-in for each attribute the stored map (``layout``: its
+    dimension names and weights, :meth:`Store.map_layout`) has and no enabled attribute
+    measures now.
+
+    A plugin that fails to load after a robot learned with it (an upgrade gone wrong, a
+    missing dependency), or an attribute disabled in the config, must not keep the robot from
+    starting: the attribute is then missing in every measurement (:class:`Unavailable`), as a
+    failing sampler's is for one sample, the map leaves it out of the distance and keeps its
+    layout, and a warning says why. Measuring it again needs nothing else: the same map goes on
+    with it.
+    """
+    if layout is None:
+        return plugins
+    dims, weights = layout
+    measured = {a.name for a in plugins.enabled}
+    groups: dict[str, list[tuple[str, float]]] = {}
+    for dim, weight in zip(dims, weights, strict=True):
+        groups.setdefault(_attribute_of(dim), []).append((dim, float(weight)))
+    failed = ", ".join(p.name for p in plugins.plugins if not p.loaded or p.errors)
+    attributes = dict(plugins.attributes)
+    for name, members in groups.items():
+        if name in measured:
+            continue
+        subs = tuple(dim.split(".", 1)[1] for dim, _ in members if "." in dim)
+        if subs and len(subs) != len(members):
+            continue  # not a layout this app writes: the mismatch check reports it
+        if name in plugins.attributes:
+            reason = f"disabled in the config ([attributes.{name}] enabled = false)"
+        else:
+            reason = "no loaded plugin provides it" + (
+                f" (plugins with errors: {failed}; `affecta plugins` says why)" if failed else ""
+            )
+        log.warning(
+            "the stored map's attribute %s is %s: it is missing in every measurement until it "
+            "is measured again; the robot goes on with the others",
+            name,
+            reason,
+        )
+        attributes[name] = Attribute(
+            sampler=Unavailable(name, subs, reason),
+            plugin="(unavailable)",
+            name=name,
+            unit="",
+            dimensions=subs,
+            bounds=((0.0, 1.0),) * len(members),
+            weight=members[0][1],
+            enabled=True,
+            budget_s=DEFAULT_BUDGET_S,
+        )
+    ordered = {name: attributes[name] for name in sorted(attributes)}
+    return dataclasses.replace(plugins, attributes=ordered)
 
 
 def check_stored_map(store: Store, plugins: Plugins, state_dir: str | os.PathLike[str]) -> None:
@@ -264,4 +321,5 @@ __all__ = [
     "extend_store",
     "insertion_index",
     "new_map_factory",
+    "with_unavailable_stand_ins",
 ]

@@ -17,11 +17,15 @@ thing, a sampler that breaks the protocol, a plugin or attribute name that is al
 each is logged with the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta
 plugins`` shows it) and that plugin (or sampler) is left out. Only a *configuration* naming an
 attribute no plugin provides is an error, a :class:`~app.config.ConfigError` at
-``attributes.NAME`` that lists the attributes there are.
+``attributes.NAME`` that lists the attributes there are, and only while no plugin failed (the
+section may be the failed plugin's: it is then ignored, with a warning). A robot that learned
+with an attribute whose plugin is broken now goes on with it missing
+(:func:`app.map_attributes.with_unavailable_stand_ins`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import importlib.metadata as metadata
 import logging
@@ -227,8 +231,10 @@ def load_plugins(
     pm = make_manager()
     infos: list[PluginInfo] = []
     attributes: dict[str, Attribute] = {}
+    clashes: dict[str, str] = {}
     for c in candidates:
-        infos.append(_register(pm, c, config, attributes))
+        infos.append(_register(pm, c, config, attributes, clashes))
+    _drop_clashes(attributes, infos, clashes)
     _check_config(config, attributes, infos)
     ordered = {name: attributes[name] for name in sorted(attributes)}
     return Plugins(manager=pm, plugins=tuple(infos), attributes=ordered)
@@ -240,7 +246,11 @@ def _refuse(c: _Candidate, problem: str) -> PluginInfo:
 
 
 def _register(
-    pm: pluggy.PluginManager, c: _Candidate, config: Config, taken: dict[str, Attribute]
+    pm: pluggy.PluginManager,
+    c: _Candidate,
+    config: Config,
+    taken: dict[str, Attribute],
+    clashes: dict[str, str],
 ) -> PluginInfo:
     if c.error is not None:
         return _refuse(c, c.error)
@@ -293,6 +303,7 @@ def _register(
                     f"sampler refused: the attribute name {attribute.name!r} is already "
                     f"registered by plugin {owner!r}; rename it"
                 )
+                clashes.setdefault(attribute.name, owner)  # neither may fill that dimension
                 continue
             taken[attribute.name] = attribute
             accepted.append(attribute)
@@ -306,6 +317,34 @@ def _register(
         attributes=tuple(sorted(accepted, key=lambda a: a.name)),
         errors=tuple(errors),
     )
+
+
+def _drop_clashes(
+    attributes: dict[str, Attribute], infos: list[PluginInfo], clashes: dict[str, str]
+) -> None:
+    """Take an attribute name two external plugins claim away from the first one too.
+
+    Which of them registers first is only the sort order of their entry points, and a map
+    that learned one plugin's readings must never go on with another's under the same name.
+    So neither is measured (a stored map then has it missing) and both say why. A built-in's
+    name stays the built-in's: a newcomer cannot take it over or knock it out.
+    """
+    sources = {info.name: info.source for info in infos}
+    for name, owner in clashes.items():
+        if sources.get(owner) == BUILTIN_SOURCE:
+            continue
+        attributes.pop(name, None)
+        problem = (
+            f"sampler {name!r} refused: another plugin also provides an attribute named "
+            f"{name!r}, so neither is measured; uninstall one or rename it"
+        )
+        log.error("plugin %s: %s", owner, problem)
+        for i, info in enumerate(infos):
+            if info.name == owner:
+                kept = tuple(a for a in info.attributes if a.name != name)
+                infos[i] = dataclasses.replace(
+                    info, attributes=kept, errors=(*info.errors, problem)
+                )
 
 
 def _describe(plugin: Any) -> str:
@@ -349,14 +388,24 @@ def _resolve(sampler: Any, plugin: str, config: Config) -> Attribute:
 def _check_config(
     config: Config, attributes: dict[str, Attribute], infos: list[PluginInfo]
 ) -> None:
+    failed = [p.name for p in infos if not p.loaded or p.errors]
     for name in config.attributes:
         if name in attributes:
             continue
         available = ", ".join(sorted(attributes)) or "(none)"
         problem = f"no plugin provides an attribute {name!r}; available: {available}"
-        failed = [p.name for p in infos if not p.loaded]
         if failed:
-            problem += f" (plugins that failed to load: {', '.join(failed)})"
+            # it may well be theirs: a broken plugin must not stop the robot by way of the
+            # config that sets it up (its attribute is then missing, see map_attributes)
+            log.warning(
+                "%s: attributes.%s: %s; plugins with errors: %s, so it may be one of "
+                "theirs; the section is ignored",
+                config.source,
+                name,
+                problem,
+                ", ".join(failed),
+            )
+            continue
         raise ConfigError(config.source, f"attributes.{name}", problem)
 
 

@@ -329,7 +329,11 @@ class Runtime:
         opened so far is closed again.
         """
         from app.hardware import build_robot
-        from app.map_attributes import check_stored_map, new_map_factory
+        from app.map_attributes import (
+            check_stored_map,
+            new_map_factory,
+            with_unavailable_stand_ins,
+        )
         from app.memory import Memory
         from app.plugins import load_plugins
         from app.store import Store, store_path
@@ -371,7 +375,11 @@ class Runtime:
                 closers.append(world.close)
             store = Store.open(store_path(state))
             closers.append(store.close)
-            check_stored_map(store, plugins, state)  # (says how: map extend, a plugin back)
+            # an attribute the map has and nothing measures now is missing, not a refusal
+            plugins = with_unavailable_stand_ins(plugins, store.map_layout())
+            check_stored_map(store, plugins, state)  # (a new attribute: says how to extend)
+            attributes = plugins.enabled
+            factory = new_map_factory(config, plugins)
             totals = store.totals()
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
             memory = Memory.open(

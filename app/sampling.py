@@ -266,6 +266,30 @@ def map_weights(attributes: Sequence[Attribute]) -> list[float]:
     return [a.weight for a in attributes for _ in a.map_dimensions]
 
 
+class Unavailable:
+    """Stands in for an attribute a stored map has and no loaded plugin measures now (its
+    plugin failed to load, was uninstalled, or the attribute is disabled): every sample has it
+    missing, as a sampler fault would, so the robot goes on with what it can measure and the
+    map keeps its layout. ``reason`` is logged once, when the stand-in is made."""
+
+    unit = ""
+
+    def __init__(self, name: str, dimensions: tuple[str, ...], reason: str) -> None:
+        self.name = name
+        self.dimensions = dimensions
+        self.reason = reason
+        self.bounds = (0.0, 1.0)
+
+    def start(self, robot: Any, clock: Clock) -> None:  # never called: SampleRun skips it
+        """Nothing to start."""
+
+    def poll(self) -> Reading | None:
+        return None
+
+    def cancel(self) -> None:
+        """Nothing to stop."""
+
+
 class _Guard:
     """Calls a sampler's methods, turning anything it raises into a logged fault."""
 
@@ -383,6 +407,11 @@ class SampleRun:
             _Guard(attribute).call("cancel")
 
     def _step(self, attribute: Attribute) -> None:
+        if isinstance(attribute.sampler, Unavailable):  # (said at start; quietly missing)
+            self._readings[attribute.name] = None
+            self._faults[attribute.name] = attribute.sampler.reason
+            self._next()
+            return
         guard = _Guard(attribute)
         if self._started_at is None:
             self._started_at = self._clock.now()
@@ -476,6 +505,7 @@ __all__ = [
     "SampleRun",
     "Sampler",
     "SamplerError",
+    "Unavailable",
     "check_reading",
     "check_sampler",
     "from_circle",

@@ -741,6 +741,15 @@ class Store:
         )
         return int(rows[0][0])
 
+    def map_layout(self) -> tuple[tuple[str, ...], tuple[float, ...]] | None:
+        """The stored map's dimension names and weights (None before a map is stored): what
+        a run must measure to go on with it. Weights never change with events, so the newest
+        snapshot alone says them."""
+        if not self.has_map():
+            return None
+        _, cm = self._snapshot(newest=True)
+        return tuple(cm.attributes), tuple(float(w) for w in cm.weights)
+
     def map_attributes(self) -> tuple[str, ...] | None:
         """Names of the stored map's dimensions (None before a map is stored)."""
         rows = self._query(

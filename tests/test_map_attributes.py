@@ -200,3 +200,58 @@ def test_extend_store_refuses_an_existing_target_and_a_missing_source(tmp_path):
         extend_store(
             tmp_path / "nothing", tmp_path / "x", plugins.attributes["noise"], (), config=config
         )
+
+
+def _measure(state, config, count):
+    from app.testing import open_runtime
+
+    rt = open_runtime(state, "explore", config=config, people=0)
+    try:
+        target = rt.counts.measurements + count
+        rt.run(until=lambda r: r.counts.measurements >= target, seconds=900)
+    finally:
+        rt.close()
+
+
+@pytest.mark.parametrize("how", ["plugin broken", "disabled"])
+def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_without_it(
+    tmp_path, monkeypatch, caplog, how
+):
+    """After an upgrade breaks a plugin (or the config disables its attribute), a robot that
+    learned with it must still start: the attribute is missing in each new measurement, the
+    map keeps its layout and what it learned, and a warning says why."""
+    import importlib
+
+    from app.store import Store, store_path
+    from app.testing import quick_config
+
+    state = tmp_path / "state"
+    with_audio = quick_config(attributes={"audio_level": {"enabled": True}})
+    _measure(state, with_audio, 2)
+    if how == "plugin broken":
+        real_import = importlib.import_module
+
+        def broken(name, *args):
+            if name == "plugins.audio_level":
+                raise ImportError("a dependency went missing in the upgrade")
+            return real_import(name, *args)
+
+        monkeypatch.setattr("app.plugins.importlib.import_module", broken)
+        now = with_audio  # its section still names audio_level: ignored, with a warning
+    else:
+        now = quick_config(attributes={"audio_level": {"enabled": False}})
+    with caplog.at_level("WARNING"):
+        _measure(state, now, 2)
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        before, after = store.measurements()[:2], store.measurements()[2:]
+        assert store.map_attributes() == ("audio_level", "time_of_drive")
+    assert len(after) == 2
+    assert all(m.raw["audio_level"] is not None for m in before)
+    assert all(m.raw["audio_level"] is None and m.raw["time_of_drive"] for m in after)
+    assert all(np.isnan(m.vector[0]) and not np.isnan(m.vector[1]) for m in after)
+    reason = "no loaded plugin provides it" if how == "plugin broken" else "disabled in the config"
+    assert f"attribute audio_level is {reason}" in caplog.text
+    if how == "disabled":  # enabled again, the same map goes on measuring it
+        _measure(state, with_audio, 1)
+        with Store.open(store_path(state), create=False, readonly=True) as store:
+            assert store.measurements()[-1].raw["audio_level"] is not None

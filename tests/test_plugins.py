@@ -209,19 +209,36 @@ def test_samplers_breaking_the_protocol_are_refused_with_the_reason(attrs, probl
     assert list(plugins.attributes) == ["fine"]  # its well-formed sibling is kept
 
 
-def test_an_attribute_name_already_taken_is_refused_with_a_clear_message(caplog):
+def test_an_attribute_name_two_plugins_claim_is_measured_by_neither(caplog):
+    """Which of two plugins registers first is only their entry points' sort order: if the
+    first kept the name, uninstalling or adding an unrelated plugin could hand a learned map
+    dimension to another plugin's readings. Neither is measured, and both say why."""
     plugins = load_plugins(
-        autoload=False, builtins=(), extra=[("first", Good("size")), ("second", Good("size"))]
+        autoload=False,
+        builtins=(),
+        extra=[("first", Good("size", "depth")), ("second", Good("size"))],
     )
     infos = {p.name: p for p in plugins.plugins}
-    assert infos["first"].attributes[0].name == "size"
+    assert [a.name for a in infos["first"].attributes] == ["depth"]  # its other one stays
     assert infos["second"].attributes == ()
     assert infos["second"].errors == (
         "sampler refused: the attribute name 'size' is already registered by plugin 'first'; "
         "rename it",
     )
-    assert plugins.attributes["size"].plugin == "first"
-    assert "plugin second (code)" in caplog.text
+    assert "another plugin also provides an attribute named 'size'" in infos["first"].errors[0]
+    assert list(plugins.attributes) == ["depth"]
+    assert "plugin second (code)" in caplog.text and "plugin first:" in caplog.text
+
+
+def test_a_built_in_attribute_name_stays_the_built_ins():
+    plugins = load_plugins(
+        autoload=False,
+        builtins=(("time_of_drive", "plugins.time_of_drive"),),
+        extra=[("impostor", Good("time_of_drive"))],
+    )
+    assert plugins.attributes["time_of_drive"].plugin == "time_of_drive"
+    infos = {p.name: p for p in plugins.plugins}
+    assert infos["time_of_drive"].errors == () and infos["impostor"].errors
 
 
 def test_a_plugin_name_already_taken_is_refused(site):
@@ -263,10 +280,14 @@ def test_config_naming_an_attribute_nobody_provides_is_a_config_error():
     assert "no plugin provides an attribute 'ceiling'; available: noise, size" in str(err)
 
 
-def test_config_error_mentions_plugins_that_failed_to_load():
-    config = config_from_dict({"attributes": {"ceiling": {}}})
-    with pytest.raises(ConfigError, match=r"failed to load: ghost"):
-        load_plugins(config, autoload=False, builtins=(("ghost", "no_such_module_here"),))
+def test_a_section_that_may_be_a_failed_plugins_is_ignored_with_a_warning(caplog):
+    """With a plugin broken, its own [attributes.NAME] section must not stop the robot: the
+    attribute may well be the broken plugin's, so the section is ignored, said loudly."""
+    config = config_from_dict({"attributes": {"ceiling": {}}}, source="robot.toml")
+    plugins = load_plugins(config, autoload=False, builtins=(("ghost", "no_such_module_here"),))
+    assert "ceiling" not in plugins.attributes
+    assert "robot.toml: attributes.ceiling: no plugin provides" in caplog.text
+    assert "plugins with errors: ghost" in caplog.text
 
 
 def test_the_builtins_are_the_three_attribute_plugins():
