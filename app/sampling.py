@@ -299,6 +299,15 @@ class _Guard:
     def call(self, method: str, *args: Any) -> tuple[bool, Any]:
         try:
             return True, getattr(self.attribute.sampler, method)(*args)
+        except SystemExit as exc:  # sys.exit() in a plugin ends the sample, not the app
+            log.error(
+                "plugin %s: attribute %s: %s() called sys.exit(%r); ignored",
+                self.attribute.plugin,
+                self.attribute.name,
+                method,
+                exc.code,
+            )
+            return False, f"{method}() called sys.exit({exc.code!r})"
         except Exception as exc:  # a plugin's bug must not stop the robot
             log.error(
                 "plugin %s: attribute %s: %s() raised %s: %s",

@@ -36,6 +36,7 @@ tests.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -81,10 +82,16 @@ def simulated_robot(
 ) -> Robot:
     """An opened simulated robot in ``room`` (a :class:`Room` or a label like ``"2x3"``).
 
-    ``person`` puts someone in front of the camera. Close it when done (or use ``with``).
+    ``config`` is used as given (its ``[robot]`` speed limit, devices, ...), seeded with
+    ``seed`` (None: the config's own ``[robot.sim] seed``). ``person`` puts someone in front of
+    the camera. Close it when done (or use ``with``).
     """
     world = room_from_label(room) if isinstance(room, str) else room
-    robot = build_robot(config or sim_config(seed), clock=VirtualClock(), room=world)
+    cfg = config or sim_config(seed)
+    if config is not None and seed is not None:
+        sim = dataclasses.replace(cfg.robot.sim, seed=seed)
+        cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, sim=sim))
+    robot = build_robot(cfg, clock=VirtualClock(), room=world)
     if person is not None:
         assert robot.sim is not None
         robot.sim.scene.person = person
@@ -137,7 +144,11 @@ def measure(
         raise ValueError(f"need samples >= 1 and tick_s > 0, got {samples}, {tick_s}")
     attributes = [as_attribute(s, config=config) for s in samplers]
     own = robot is None
-    bot = robot if robot is not None else simulated_robot(room, seed=seed, person=person)
+    bot = (
+        robot
+        if robot is not None
+        else simulated_robot(room, seed=seed, config=config, person=person)
+    )
     clock = bot.clock
     if not isinstance(clock, VirtualClock):
         raise ValueError("measure() needs a robot on a VirtualClock (a simulated one)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -188,6 +189,17 @@ def test_a_sampler_raising_is_missing_and_the_others_are_measured(method, caplog
     assert f"plugin test: attribute bad: {method}() raised RuntimeError" in caplog.text
     assert "cancel" in bad.calls  # it was told to stop
     assert robot.base.stops >= 1  # and the wheels were stopped whatever it left running
+
+
+def test_a_sampler_calling_sys_exit_is_a_fault_not_the_end_of_the_app(caplog):
+    bad = Scripted("bad", 1.0)
+    bad.poll = lambda: sys.exit(3)
+    good = Scripted("good", 2.0)
+    sample, _, robot = run(attributes(bad, good))
+    assert sample.raw["bad"] is None and sample.raw["good"] == 2.0
+    assert sample.faults["bad"] == "poll() called sys.exit(3)"
+    assert "plugin test: attribute bad: poll() called sys.exit(3)" in caplog.text
+    assert robot.base.stops >= 1
 
 
 def test_a_sampler_raising_in_cancel_too_is_contained(caplog):

@@ -1,0 +1,48 @@
+"""app.testing itself: what a plugin's or a tree's tests get is the config they give."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.config import config_from_dict
+from app.testing import measure, quick_config, simulated_robot
+
+
+class Drive:
+    """Drives forward for one second at a speed over the robot's limit, then reads 1.0."""
+
+    name = "drive_probe"
+    unit = "s"
+    bounds = (0.0, 1.0)
+    weight = 1.0
+
+    def start(self, robot, clock):
+        self.robot, self.clock, self.until = robot, clock, clock.now() + 1.0
+        robot.base.drive_straight(300)
+
+    def poll(self):
+        if self.clock.now() < self.until:
+            return None
+        self.robot.base.stop()
+        return 1.0
+
+    def cancel(self):
+        self.robot.base.stop()
+
+
+def test_measure_runs_the_robot_of_the_config_it_is_given():
+    seen: list[tuple[int, int]] = []
+    config = config_from_dict({"robot": {"speed_limit_mm_s": 50}})
+    measure([Drive()], "6x5", config=config, on_tick=lambda r: seen.append(r.base.commanded))
+    assert max(max(abs(v) for v in velocities) for velocities in seen) == 50
+
+
+def test_a_simulated_robot_from_a_config_is_seeded():
+    config = quick_config(seed=0)
+
+    def frame(seed):
+        with simulated_robot("6x5", seed=seed, config=config) as robot:
+            return robot.camera.read()
+
+    assert np.array_equal(frame(4), frame(4))
+    assert not np.array_equal(frame(4), frame(5))
