@@ -270,7 +270,7 @@ def _register(
     except Exception as exc:  # pluggy's validation: unknown arguments, registered twice, ...
         return _refuse(c, f"cannot register: {type(exc).__name__}: {exc}")
 
-    errors: list[str] = []
+    errors: list[str] = _hook_problems(pm, c)
     accepted: list[Attribute] = []
     for impl in pm.hook.affecta_attributes.get_hookimpls():
         if impl.plugin_name != c.name:
@@ -317,6 +317,35 @@ def _register(
         attributes=tuple(sorted(accepted, key=lambda a: a.name)),
         errors=tuple(errors),
     )
+
+
+def _hook_problems(pm: pluggy.PluginManager, c: _Candidate) -> list[str]:
+    """What would make a just registered plugin silently provide nothing: a hook name affecta
+    does not have (a typo, pluggy's ``check_pending``), a hook function left unmarked, or no
+    hook at all (an entry point aimed at the wrong module)."""
+    known = sorted(name for name, caller in vars(pm.hook).items() if caller.spec is not None)
+    problems = []
+    implemented = []
+    for name, caller in vars(pm.hook).items():
+        if not any(impl.plugin_name == c.name for impl in caller.get_hookimpls()):
+            continue
+        if caller.spec is None:
+            problems.append(
+                f"{name} is not an affecta hook (the hooks are: {', '.join(known)}); "
+                "is it misspelt?"
+            )
+        else:
+            implemented.append(name)
+    for name in known:
+        if name not in implemented and callable(getattr(c.obj, name, None)):
+            problems.append(f"{name} is not marked @hookimpl (from app import hookimpl)")
+            implemented.append(name)  # (said once: not also "implements no hook")
+    if not implemented and not problems:
+        problems.append(
+            f"implements no affecta hook ({', '.join(known)}): is the entry point "
+            f"{c.module!r} the module that defines it?"
+        )
+    return problems
 
 
 def _drop_clashes(

@@ -79,7 +79,7 @@ def test_a_broken_external_plugin_is_listed_with_its_error(tmp_path, monkeypatch
     (site / "affecta_bad.py").write_text("import no_such_dependency\n")
     monkeypatch.syspath_prepend(str(site))
     monkeypatch.setenv("AFFECTA_DISABLE_PLUGIN_AUTOLOAD", "0")
-    assert main(["plugins", "--json"]) == 0
+    assert main(["plugins", "--json"]) == 1  # listed, and said by the exit status
     data = {p["name"]: p for p in json.loads(capsys.readouterr().out)}
     assert data["bad"]["loaded"] is False and data["bad"]["source"] == "affecta-bad"
     assert "No module named 'no_such_dependency'" in data["bad"]["errors"][0]

@@ -343,3 +343,39 @@ def test_one_module_under_two_entry_points_is_refused_in_one_sentence(site):
     (error,) = infos["thing_again"].errors
     assert "already registered as plugin 'affecta_thing'" in error
     assert "\n" not in error and "{" not in error  # not pluggy's dump of the registry
+
+
+class Misspelt:
+    @hookimpl
+    def affecta_attribute(self, config):  # (no final "s")
+        return [make_sampler("size")]
+
+
+class Unmarked:
+    def affecta_attributes(self, config):  # (no @hookimpl)
+        return [make_sampler("size")]
+
+
+class NoHooks:
+    def helper(self):
+        return 1
+
+
+@pytest.mark.parametrize(
+    ("plugin", "problem"),
+    [
+        (
+            Misspelt(),
+            "affecta_attribute is not an affecta hook (the hooks are: affecta_attributes)",
+        ),
+        (Unmarked(), "affecta_attributes is not marked @hookimpl (from app import hookimpl)"),
+        (NoHooks(), "implements no affecta hook (affecta_attributes)"),
+    ],
+)
+def test_a_plugin_that_would_silently_provide_nothing_says_why(plugin, problem, caplog):
+    """A hook's name misspelt, its marker forgotten, or the entry point aimed at the wrong
+    module: each loads without error and provides no attribute, which nobody would notice."""
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("mine", plugin)])
+    (info,) = plugins.plugins
+    assert info.attributes == () and any(problem in e for e in info.errors), info.errors
+    assert problem in caplog.text

@@ -2,7 +2,8 @@
 
 The first thing to run after installing a plugin: it shows whether the plugin was found
 (built-in, or the distribution it came with), whether it loaded, and with which unit, bounds,
-weight and enabled state each attribute will be used under the current config.
+weight and enabled state each attribute will be used under the current config. It exits 1
+when any plugin or sampler was refused (the listing says why), so a plugin's CI can check it.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ def _plugins(args: argparse.Namespace) -> int:
         print(json.dumps([p.to_json() for p in plugins.plugins], indent=2))
     else:
         print(render_plugins(plugins.plugins), end="")
-    return 0
+    # 1 when a plugin, or one of its samplers, was refused: a plugin's CI can tell
+    return 1 if any(p.errors or not p.loaded for p in plugins.plugins) else 0
 
 
 def render_plugins(infos: tuple[PluginInfo, ...]) -> str:
