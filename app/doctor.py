@@ -519,6 +519,55 @@ def check_state_dir(config: Config, cli_state: str | None = None) -> Check:
     )
 
 
+def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
+    """The stored map (if any) fits what the installed plugins and the config measure now:
+    the check to run after installing, upgrading or removing a plugin, before the robot is
+    started and refuses."""
+    from app.config import ConfigError
+    from app.map_attributes import attribute_mismatch, with_unavailable_stand_ins
+    from app.plugins import load_plugins
+    from app.store import Store, StoreError, resolve_state_dir, store_path
+
+    name = "stored map"
+    try:
+        folder = resolve_state_dir(cli_state, config.store.state_dir)
+        path = store_path(folder)
+        if not path.exists() or path.stat().st_size == 0:
+            return Check(
+                name, True, "no map yet: the first run makes one of the attributes enabled"
+            )
+        with Store.open(path, create=False, readonly=True) as store:
+            layout = store.map_layout()
+    except StoreError as exc:
+        return Check(name, False, f"not checked: {exc}", "see the state dir line")
+    if layout is None:
+        return Check(name, True, "no map yet: the first run makes one of the attributes enabled")
+    try:
+        plugins = load_plugins(config)
+    except ConfigError as exc:
+        return Check(name, False, f"not checked: {exc}", "see the plugins line")
+    fitted = with_unavailable_stand_ins(plugins, layout)
+    dims, weights = layout
+    mismatch = attribute_mismatch(dims, fitted.dimensions)
+    if mismatch is not None:
+        return Check(name, False, mismatch.message(folder).replace("\n", " "), "as it says")
+    if [float(w) for w in weights] != fitted.weights:
+        return Check(
+            name,
+            False,
+            f"the map's weights are {list(weights)}, the config's {fitted.weights}",
+            "set [attributes.NAME] weight back to the map's, or start a new state directory",
+        )
+    missing = [a.name for a in fitted.enabled if a.plugin == "(unavailable)"]
+    detail = f"its attributes {list(dims)} are what the robot measures"
+    if missing:
+        detail = (
+            f"the robot will start, but {', '.join(missing)} will be missing in every "
+            "measurement (not measured now: disabled, or its plugin is not loaded)"
+        )
+    return Check(name, True, detail)
+
+
 def check_behavior_table(config: Config) -> Check:
     """The behaviour table (``[tree] behaviors_file``, else the built-in one) reads and checks."""
     from app.behavior_table import BehaviorTableError, configured_behavior_table
@@ -615,6 +664,7 @@ def run_checks(
         _guarded("microphone", lambda: check_microphone(config)),
         _guarded("voice", lambda: check_voice(config, play=speak)),
         _guarded("state dir", lambda: check_state_dir(config, state)),
+        _guarded("stored map", lambda: check_stored_map(config, state)),
         _guarded("behaviour table", lambda: check_behavior_table(config)),
         _guarded("trees", lambda: check_trees(config)),
         _guarded("plugins", lambda: check_plugins(config)),

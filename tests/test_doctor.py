@@ -80,6 +80,7 @@ def test_json_lists_every_check(capsys):
         "microphone",
         "voice",
         "state dir",
+        "stored map",
         "behaviour table",
         "trees",
         "plugins",
@@ -100,7 +101,7 @@ def test_missing_port_fails_with_the_by_id_and_dialout_fix(tmp_path, capsys):
     assert line_of(lines, "stop guard").startswith("✗ stop guard: not tried")
     # The devices that are fine still get checked and pass.
     assert line_of(lines, "camera").startswith("✓") and line_of(lines, "plugins").startswith("✓")
-    assert lines[-1] == "3 of 11 check(s) failed"
+    assert lines[-1] == "3 of 12 check(s) failed"
     assert "Traceback" not in err
 
 
@@ -388,3 +389,31 @@ def test_a_check_that_raises_becomes_a_failed_line(monkeypatch):
     camera = next(c for c in checks if c.name == "camera")
     assert not camera.ok and "OSError: the camera driver crashed" in camera.detail
     assert [c.name for c in checks if not c.ok] == ["camera"]
+
+
+def test_the_stored_map_is_checked_against_what_the_robot_measures_now(tmp_path, capsys):
+    """Run after installing or removing a plugin: doctor must say what the run will do with
+    the stored map, not pass and leave the refusal to the robot's start."""
+    from app.testing import open_runtime, quick_config
+
+    state = tmp_path / "state"
+    rt = open_runtime(state, "explore", config=quick_config(), people=0)
+    try:
+        rt.run(until=lambda r: r.counts.measurements >= 1, seconds=300)
+    finally:
+        rt.close()
+    sim = {**SIM_DEVICES, "robot": {"backend": "sim"}}
+    only_drive = {"audio_level": {"enabled": False}, "room_colour": {"enabled": False}}
+    fits = write_config(tmp_path, {**sim, "attributes": only_drive}, "fits.toml")
+    _, lines, _ = doctor_cli(capsys, "--config", str(fits), "--state", str(state))
+    assert line_of(lines, "stored map").startswith("✓ stored map: its attributes ['time_of_drive']")
+    more = write_config(
+        tmp_path, {**sim, "attributes": {**only_drive, "audio_level": {}}}, "m.toml"
+    )
+    code, lines, _ = doctor_cli(capsys, "--config", str(more), "--state", str(state))
+    found = line_of(lines, "stored map")
+    assert code == 1 and found.startswith("✗") and "affecta map extend" in found
+    weighted = {**only_drive, "time_of_drive": {"weight": 2.0}}
+    heavier = write_config(tmp_path, {**sim, "attributes": weighted}, "w.toml")
+    _, lines, _ = doctor_cli(capsys, "--config", str(heavier), "--state", str(state))
+    assert line_of(lines, "stored map").startswith("✗ stored map: the map's weights are [1.0]")
