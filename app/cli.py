@@ -155,8 +155,9 @@ def call_handler(handler: Handler, args: argparse.Namespace) -> int:
     except UserError as exc:
         print(f"affecta: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("affecta: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        detail = str(exc)  # (a stuck tick says where it was stuck)
+        print(f"affecta: interrupted{': ' + detail if detail else ''}", file=sys.stderr)
         return 130
 
 

@@ -114,6 +114,19 @@ class Counts:
     rounds: int = 0
 
 
+#: A tick longer than this (wall seconds) is logged, naming what ran: the robot could not react.
+SLOW_TICK_S = 1.0
+#: A SIGINT/SIGTERM during a tick that has run this long breaks out of it (see StuckTick).
+STUCK_TICK_S = 2.0
+
+
+class StuckTick(KeyboardInterrupt):
+    """A stop was asked for while one tick had been running for over :data:`STUCK_TICK_S`:
+    the loop is unwound from the signal handler (the usual stop waits for the tick to end,
+    which a blocking plugin never does), the robot is stopped and the store closed as for
+    Ctrl-C. The message names what the tree was doing."""
+
+
 #: Mixed into ``[runtime] seed`` for the tree's own generator (pair choices, turn angles), so
 #: it never draws the numbers the map's initial vectors or the simulated people draw: one
 #: ``--seed`` seeds them all with the same number.
@@ -283,6 +296,8 @@ class Runtime:
         self._next_due: float | None = None
         self._last_tip: tuple[str, str] | None = None
         self._next_link = 0.0
+        self._tick_began: float | None = None  # (wall) while a tick runs: see StuckTick
+        self._slow_tick_quiet_until = 0.0
         # systemd's watchdog runs in real time even when the robot is simulated
         self._watchdog = systemd.WatchdogFeeder(MonotonicClock())
         init_blackboard()
@@ -468,10 +483,14 @@ class Runtime:
         if self._closed:
             raise RuntimeError("this runtime is closed")
         t0 = time.perf_counter()
+        self._tick_began = time.monotonic()
         # the root's own tick: BehaviourTree.tick would also walk every node for visitors
         # and handlers, which this loop does not use
         self.root.tick_once()
+        self._tick_began = None
         t1 = time.perf_counter()
+        if t1 - t0 > SLOW_TICK_S:
+            self._warn_slow_tick(t1 - t0)
         self._watchdog.feed()  # only a loop that keeps ticking keeps the service alive
         self.ticks += 1
         now = self.clock.now()
@@ -488,6 +507,28 @@ class Runtime:
             self._publish_link(now)
         self.stats.add(t1 - t0, time.perf_counter() - t0)
         return self.root.status
+
+    def busy_with(self) -> str:
+        """What the tree is doing, as a person reads it: the tip, and for a measurement the
+        plugin whose sampler runs (what a stuck or slow tick is blamed on)."""
+        for node in self.root.iterate():  # (mid-tick, the tip is still the last tick's)
+            detail = getattr(node, "busy_with", None)
+            if isinstance(detail, str):
+                return f"{node.name!r} ({detail})"
+        tip = self.root.tip()
+        return "the tree" if tip is None else repr(tip.name)
+
+    def _warn_slow_tick(self, seconds: float) -> None:
+        now = time.monotonic()
+        if now < self._slow_tick_quiet_until:
+            return
+        self._slow_tick_quiet_until = now + 60.0
+        log.warning(
+            "one tick took %.2f s in %s: nothing else, the safety guard included, runs while a "
+            "behaviour or plugin blocks (a sampler's poll() must return at once)",
+            seconds,
+            self.busy_with(),
+        )
 
     def _pass_time(self) -> None:
         clock = self.clock
@@ -609,6 +650,15 @@ class Runtime:
                 raise KeyboardInterrupt
             log.warning("signal %d: stopping the robot and closing the store", signo)
             self.stop()
+            began = self._tick_began
+            if began is not None and time.monotonic() - began > STUCK_TICK_S:
+                # the loop only sees the stop between ticks: one that never returns (a
+                # plugin's poll() blocking) would hold the app until a second signal
+                where = "" if frame is None else f" at {frame.f_code.co_filename}:{frame.f_lineno}"
+                raise StuckTick(
+                    f"the tree was stuck in one tick for {time.monotonic() - began:.0f} s in "
+                    f"{self.busy_with()}{where}; broke out of it"
+                )
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
@@ -662,4 +712,12 @@ def _nothing() -> None:
     """Nothing to close."""
 
 
-__all__ = ["TRANSITIONS_FILE", "Counts", "Runtime", "TickStats", "Transition", "read_transitions"]
+__all__ = [
+    "TRANSITIONS_FILE",
+    "Counts",
+    "Runtime",
+    "StuckTick",
+    "TickStats",
+    "Transition",
+    "read_transitions",
+]

@@ -383,6 +383,8 @@ class SampleRun:
         self._faults: dict[str, str] = {}
         self._result: Sample | None = None
         self._cancelled = False
+        #: The attribute whose sampler was called last (the one a slow or stuck tick ran).
+        self.last_called: Attribute | None = None
 
     @property
     def dimensions(self) -> tuple[str, ...]:
@@ -416,6 +418,7 @@ class SampleRun:
             _Guard(attribute).call("cancel")
 
     def _step(self, attribute: Attribute) -> None:
+        self.last_called = attribute
         if isinstance(attribute.sampler, Unavailable):  # (said at start; quietly missing)
             self._readings[attribute.name] = None
             self._faults[attribute.name] = attribute.sampler.reason

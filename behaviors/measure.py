@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 import warnings
 from typing import Any
 
@@ -22,6 +23,9 @@ from app.sampling import Sample, SampleRun
 from behaviors.common import BUMPS_HANDLED, SAMPLE, Step
 
 log = logging.getLogger(__name__)
+
+#: A sampler poll slower than this (wall seconds) is what a slow tick is blamed on.
+SLOW_POLL_S = 0.05
 
 
 def combine(samples: list[Sample]) -> dict[str, Any]:
@@ -51,6 +55,9 @@ class MeasureContext(Step):
         super().__init__(name=name)
         self.samples = samples
         self._run: SampleRun | None = None
+        self._last_run: SampleRun | None = None  # (the run polled last, for busy_with)
+        self._in_poll = False
+        self._last_poll_s = 0.0
         self._taken: list[Sample] = []
 
     def on_start(self) -> None:
@@ -63,7 +70,14 @@ class MeasureContext(Step):
 
     def on_tick(self) -> Status:
         assert self._run is not None
-        sample = self._run.poll()
+        self._last_run = self._run
+        self._in_poll = True
+        began = time.perf_counter()
+        try:
+            sample = self._run.poll()
+        finally:
+            self._in_poll = False
+            self._last_poll_s = time.perf_counter() - began
         if sample is None:
             return Status.RUNNING
         if sample.faults:
@@ -82,7 +96,17 @@ class MeasureContext(Step):
         self.bb.set(SAMPLE, combined, overwrite=True)
         return Status.SUCCESS
 
+    @property
+    def busy_with(self) -> str | None:
+        """Whose sampler a stuck tick is in, or the last slow one ran (a poll over
+        :data:`SLOW_POLL_S`): a plugin's, named for the runtime's report; None otherwise."""
+        called = None if self._last_run is None else self._last_run.last_called
+        if called is None or not (self._in_poll or self._last_poll_s > SLOW_POLL_S):
+            return None
+        return f"plugin {called.plugin}'s attribute {called.name}"
+
     def on_stop(self, new_status: Status) -> None:
+        self._last_poll_s = 0.0
         if self._run is not None:
             self._run.cancel()  # idempotent; cancels the running sampler (wheels stop)
             self._run = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import sys
 import time
 
 import numpy as np
@@ -305,3 +306,110 @@ def test_only_the_person_who_watched_both_behaviours_votes_and_is_recorded(tmp_p
         assert interaction.winner is None and interaction.source == "none"
     else:
         assert interaction.winner in interaction.shown and interaction.source == "sim-person-1"
+
+
+STUCK_PLUGIN = """
+import time
+from app import hookimpl
+
+
+class Stuck:
+    name = "stuck"
+    unit = "s"
+    bounds = (0.0, 1.0)
+    weight = 1.0
+
+    def start(self, robot, clock):
+        pass
+
+    def poll(self):
+        time.sleep(3600)  # a blocking call: never returns within a tick
+
+    def cancel(self):
+        pass
+
+
+@hookimpl
+def affecta_attributes(config):
+    return [Stuck()]
+"""
+
+
+def _install_stuck_plugin(tmp_path, monkeypatch, source):
+    """Install ``source`` as the plugin ``stuck`` (an entry point in a site dir on the path,
+    as pip leaves it); a config measuring it and time of drive only."""
+    from app.config import to_toml
+
+    site = tmp_path / "site"
+    info = site / "affecta_stuck-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: affecta-stuck\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[affecta]\nstuck = affecta_stuck\n")
+    (site / "affecta_stuck.py").write_text(source)
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.delitem(sys.modules, "affecta_stuck", raising=False)  # (another test's)
+    monkeypatch.setenv("AFFECTA_DISABLE_PLUGIN_AUTOLOAD", "0")
+    config = tmp_path / "robot.toml"
+    off = {"enabled": False}
+    config.write_text(to_toml({"attributes": {"audio_level": off, "room_colour": off}}))
+    return config
+
+
+def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
+    tmp_path, monkeypatch, caplog
+):
+    from app import runtime
+    from app.config import load_config
+    from app.sim.world import SimWorld
+
+    slow = STUCK_PLUGIN.replace("time.sleep(3600)", "time.sleep(0.1)\n        return 0.5")
+    config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
+    monkeypatch.setattr(runtime, "SLOW_TICK_S", 0.05)
+    rt = runtime.Runtime.open(
+        quick_config_over(config), "explore", state_dir=tmp_path / "state", world=SimWorld("2x3")
+    )
+    try:
+        with caplog.at_level("WARNING", logger="app.runtime"):
+            rt.run(max_ticks=5, handle_signals=False)
+    finally:
+        rt.close()
+    (warning,) = [r.getMessage() for r in caplog.records if "one tick took" in r.getMessage()]
+    assert "'Measure context' (plugin stuck's attribute stuck)" in warning
+
+
+def quick_config_over(config):
+    """``config`` with the simulated devices and the quick rounds of the tree-test kit."""
+    import dataclasses
+
+    quick = quick_config()
+    return dataclasses.replace(quick, attributes=config.attributes)
+
+
+def test_a_stop_during_a_tick_a_plugin_never_returns_from_breaks_out_and_names_it(
+    tmp_path, monkeypatch, capsys
+):
+    """The loop sees a stop only between ticks, so a sampler whose poll() blocks held the app
+    through SIGINT until a second one, which then named nothing. One signal must do, and the
+    message must say whose poll it was stuck in."""
+    import threading
+
+    from app.cli import main
+
+    config = _install_stuck_plugin(tmp_path, monkeypatch, STUCK_PLUGIN)
+    state = tmp_path / "state"
+    timer = threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    started = time.monotonic()
+    try:
+        code = main(["simulate", "--config", str(config), "--state", str(state),
+                     "--minutes", "10", "--no-web", "--quiet"])  # fmt: skip
+    finally:
+        timer.cancel()
+    took = time.monotonic() - started
+    err = capsys.readouterr().err
+    assert code == 130, err
+    assert took < 10.0  # one signal, not a wait for the sleep (or a second signal)
+    assert "stuck in one tick" in err and "plugin stuck's attribute stuck" in err
+    assert "affecta_stuck.py" in err
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        assert store.totals().runs == 1  # the store was closed cleanly and opens whole
