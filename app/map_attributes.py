@@ -20,9 +20,10 @@ import dataclasses
 import logging
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -192,6 +193,72 @@ def with_unavailable_stand_ins(
     return dataclasses.replace(plugins, attributes=ordered)
 
 
+def measured_record(
+    attributes: Sequence[Attribute], previous: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    """What a run stores of how it measures each attribute (``runs.config["measured"]``): the
+    plugin, unit and bounds, which a map's learned vectors depend on and its layout does not
+    record. An attribute that is missing this run keeps its previous entry, so a run with a
+    broken plugin does not make the next one forget how it was measured."""
+    out: dict[str, Any] = {}
+    for a in attributes:
+        if isinstance(a.sampler, Unavailable):
+            if previous is not None and a.name in previous:
+                out[a.name] = previous[a.name]
+            continue
+        out[a.name] = {"plugin": a.plugin, "unit": a.unit, "bounds": [list(b) for b in a.bounds]}
+    return out
+
+
+class MapNormalisationError(StoreError):
+    """An attribute the map learned is normalised differently now (its bounds or unit): the
+    map's vectors and the new measurements would not be the same numbers."""
+
+
+def check_measured_like_before(
+    attributes: Sequence[Attribute],
+    previous: Mapping[str, Any] | None,
+    state_dir: str | os.PathLike[str],
+) -> None:
+    """Refuse a change of bounds or unit of an attribute the stored map learned (the weights
+    are checked with the map itself); a change of the plugin that measures it is a warning."""
+    if not previous:
+        return
+    problems = []
+    for a in attributes:
+        before = previous.get(a.name)
+        if isinstance(a.sampler, Unavailable) or not isinstance(before, dict):
+            continue
+        bounds = [list(b) for b in a.bounds]
+        if before.get("bounds") != bounds or before.get("unit") != a.unit:
+            shown = _one_pair_if_same(before.get("bounds"))
+            problems.append(
+                f"  - {a.name}: the map learned it in {before.get('unit')!r} normalised over "
+                f"{shown}, the robot now measures it in {a.unit!r} over "
+                f"{a.display_bounds}: set [attributes.{a.name}] bounds = {shown} to go on with "
+                "this map, or start a new map in another state directory"
+            )
+        elif before.get("plugin") != a.plugin:
+            log.warning(
+                "attribute %s was measured by plugin %r when the map learned it, now by %r",
+                a.name,
+                before.get("plugin"),
+                a.plugin,
+            )
+    if problems:
+        raise MapNormalisationError(
+            f"the stored map in {os.fspath(state_dir)} would be mixed with other numbers:\n"
+            + "\n".join(problems)
+        )
+
+
+def _one_pair_if_same(bounds: Any) -> Any:
+    """Stored bounds as the config writes them: one pair when every dimension has the same."""
+    if isinstance(bounds, list) and bounds and all(b == bounds[0] for b in bounds):
+        return bounds[0]
+    return bounds
+
+
 def check_stored_map(store: Store, plugins: Plugins, state_dir: str | os.PathLike[str]) -> None:
     """Raise :class:`MapLayoutError` if ``store`` holds a map of other attributes.
 
@@ -315,11 +382,14 @@ def extend_store(
 __all__ = [
     "AttributeMismatch",
     "MapLayoutError",
+    "MapNormalisationError",
     "attribute_mismatch",
+    "check_measured_like_before",
     "check_stored_map",
     "extend_map",
     "extend_store",
     "insertion_index",
+    "measured_record",
     "new_map_factory",
     "with_unavailable_stand_ins",
 ]

@@ -345,7 +345,9 @@ class Runtime:
         """
         from app.hardware import build_robot
         from app.map_attributes import (
+            check_measured_like_before,
             check_stored_map,
+            measured_record,
             new_map_factory,
             with_unavailable_stand_ins,
         )
@@ -395,13 +397,16 @@ class Runtime:
             check_stored_map(store, plugins, state)  # (a new attribute: says how to extend)
             attributes = plugins.enabled
             factory = new_map_factory(config, plugins)
+            previous = store.latest_measured() if store.has_map() else None
+            check_measured_like_before(attributes, previous, state)
+            record = {**config_to_dict(config), "measured": measured_record(attributes, previous)}
             totals = store.totals()
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
             memory = Memory.open(
                 store,
                 new_map_factory=factory,
                 # (recorded once the stored map is accepted: a refused store stays as it was)
-                run_id=lambda: store.start_run(mode=mode, config=config_to_dict(config)),
+                run_id=lambda: store.start_run(mode=mode, config=record),
                 clock=clock,
                 snapshot_every=config.store.snapshot_every,
             )

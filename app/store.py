@@ -741,6 +741,18 @@ class Store:
         )
         return int(rows[0][0])
 
+    def latest_measured(self) -> dict[str, Any] | None:
+        """How the latest run that says so measured each attribute (its config's
+        ``"measured"`` entry: plugin, unit, bounds per attribute); None if no run says."""
+        for (text,) in self._query("SELECT config FROM runs ORDER BY id DESC"):
+            try:
+                measured = json.loads(text).get("measured")
+            except (ValueError, AttributeError):
+                continue
+            if isinstance(measured, dict):
+                return measured
+        return None
+
     def map_layout(self) -> tuple[tuple[str, ...], tuple[float, ...]] | None:
         """The stored map's dimension names and weights (None before a map is stored): what
         a run must measure to go on with it. Weights never change with events, so the newest

@@ -255,3 +255,27 @@ def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_wi
         _measure(state, with_audio, 1)
         with Store.open(store_path(state), create=False, readonly=True) as store:
             assert store.measurements()[-1].raw["audio_level"] is not None
+
+
+def test_a_learned_attribute_normalised_over_other_bounds_now_is_refused_with_the_fix(tmp_path):
+    """Bounds turn a reading into the map's [0, 1]: a map learned over [0, 30] s must not go
+    on with readings normalised over [0, 20] s. The weights had this check; bounds had not."""
+    from app.map_attributes import MapNormalisationError
+    from app.store import Store, store_path
+    from app.testing import quick_config
+
+    state = tmp_path / "state"
+    _measure(state, quick_config(), 1)
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        runs = store.totals().runs
+        learned = store.latest_measured()["time_of_drive"]
+    assert learned["plugin"] == "time_of_drive" and learned["unit"] == "s"
+    narrower = quick_config(attributes={"time_of_drive": {"bounds": [0.0, 20.0]}})
+    with pytest.raises(MapNormalisationError) as info:
+        _measure(state, narrower, 1)
+    low, high = learned["bounds"][0]
+    assert f"set [attributes.time_of_drive] bounds = [{low}, {high}]" in str(info.value)
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        assert store.totals().runs == runs  # refused before a run was recorded
+    same = quick_config(attributes={"time_of_drive": {"bounds": [low, high]}})
+    _measure(state, same, 1)  # the same numbers, said explicitly: goes on
