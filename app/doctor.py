@@ -524,7 +524,12 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
     the check to run after installing, upgrading or removing a plugin, before the robot is
     started and refuses."""
     from app.config import ConfigError
-    from app.map_attributes import attribute_mismatch, with_unavailable_stand_ins
+    from app.map_attributes import (
+        MapNormalisationError,
+        attribute_mismatch,
+        check_measured_like_before,
+        with_unavailable_stand_ins,
+    )
     from app.plugins import load_plugins
     from app.store import Store, StoreError, resolve_state_dir, store_path
 
@@ -538,6 +543,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
             )
         with Store.open(path, create=False, readonly=True) as store:
             layout = store.map_layout()
+            measured = store.latest_measured()
     except StoreError as exc:
         return Check(name, False, f"not checked: {exc}", "see the state dir line")
     if layout is None:
@@ -558,6 +564,10 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
             f"the map's weights are {list(weights)}, the config's {fitted.weights}",
             "set [attributes.NAME] weight back to the map's, or start a new state directory",
         )
+    try:
+        check_measured_like_before(fitted.enabled, measured, folder)
+    except MapNormalisationError as exc:
+        return Check(name, False, str(exc).replace("\n", " "), "as it says")
     missing = [a.name for a in fitted.enabled if a.plugin == "(unavailable)"]
     detail = f"its attributes {list(dims)} are what the robot measures"
     if missing:
