@@ -184,6 +184,9 @@ class AttributeConfig:
     bounds: tuple[float, float] | None = field(default=None, metadata=_opt(_bounds))
     #: Longest one sample may take, seconds on the robot's clock; over it the sample is missing.
     budget_s: float | None = field(default=None, metadata=_opt(_positive))
+    #: ``[attributes.NAME.settings]``: the plugin's own settings, passed on unchecked (the
+    #: plugin checks them); the keys above stay the app's, so their typos are still caught.
+    settings: dict[str, Any] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------
@@ -583,6 +586,8 @@ def _convert(value: Any, tp: Any, source: str, key: str) -> Any:
         if value is None and type(None) in typing.get_args(tp):
             return None  # (TOML has no null; a dict from config_to_dict does: "not set")
         members = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(members) == 1:  # X | None: X's own message ("a finite number", ...)
+            return _convert(value, members[0], source, key)
         for member in members:
             try:
                 return _convert(value, member, source, key)
@@ -627,6 +632,8 @@ def _convert(value: Any, tp: Any, source: str, key: str) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(source, key, f"expected a string, got {value!r}")
+        return value
+    if tp is Any:  # a plugin's own setting: whatever TOML holds, for the plugin to check
         return value
     raise TypeError(f"config field {key} has an unsupported type {tp!r}")
 

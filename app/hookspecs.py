@@ -54,9 +54,10 @@ hookimpl = pluggy.HookimplMarker(PROJECT_NAME)
 def affecta_attributes(config: Config) -> Sequence[Sampler]:  # type: ignore[empty-body]
     """Return the attribute samplers this plugin offers (a list, may be empty).
 
-    ``config`` is the effective :class:`app.config.Config`; a plugin may read its own
-    ``config.attributes[NAME]`` section, but enabling, weights and bounds from the config are
-    applied by the app, so a plugin need not look at them. Called once when plugins are
+    ``config`` is the effective :class:`app.config.Config`. A plugin's own settings are
+    ``config.attributes[NAME].settings`` (the TOML table ``[attributes.NAME.settings]``, passed
+    on unchecked: check them, and raise to refuse them); enabling, weights and bounds from the
+    config are applied by the app, so a plugin need not look at them. Called once when plugins are
     loaded; each returned sampler is reused for every sample, so keep per-sample state in
     ``start``. A sampler whose ``name`` another plugin already registered is refused.
     """

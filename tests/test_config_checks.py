@@ -209,3 +209,18 @@ def test_output_cut_short_by_its_reader_is_not_a_traceback(tmp_path):
     shell = f"{sys.executable} -m app status --state {state} --transitions | head -n 1 >/dev/null"
     done = subprocess.run(["sh", "-c", shell], capture_output=True, text=True)
     assert "Traceback" not in done.stderr and "BrokenPipeError" not in done.stderr, done.stderr
+
+
+def test_a_plugins_own_settings_pass_through_and_the_apps_keys_stay_checked(tmp_path):
+    from app.config import load_config
+
+    text = (
+        "[attributes.light_level]\nweight = 0.5\n"
+        "[attributes.light_level.settings]\nframes = 5\nmode = \"fast\"\n"
+    )
+    config = load_config(_write(tmp_path, text))
+    assert config.attributes["light_level"].settings == {"frames": 5, "mode": "fast"}
+    with pytest.raises(ConfigError, match=r"attributes\.light_level\.frames: unknown key"):
+        config_from_dict({"attributes": {"light_level": {"frames": 5}}})  # not in settings
+    with pytest.raises(ConfigError, match=r"attributes\.x\.weight: expected a finite number"):
+        config_from_dict({"attributes": {"x": {"weight": float("nan")}}})

@@ -140,4 +140,5 @@ def test_the_examples_own_tests_pass_against_the_installed_plugin(site):
         timeout=120,
     )
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "3 passed" in result.stdout
+    tests = sum(t.read_text().count("\ndef test_") for t in (EXAMPLE / "tests").glob("test_*.py"))
+    assert f"{tests} passed" in result.stdout  # every one ran: none skipped or uncollected

@@ -40,7 +40,8 @@ def test_the_example_trees_own_tests_pass():
         cwd=EXAMPLE,
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
-    assert "3 passed" in done.stdout
+    tests = sum(t.read_text().count("\ndef test_") for t in (EXAMPLE / "tests").glob("test_*.py"))
+    assert f"{tests} passed" in done.stdout  # every one ran: none skipped or uncollected
 
 
 def test_affecta_tree_draws_the_configured_factory(tmp_path):

@@ -68,7 +68,17 @@ class LightLevel:
         self._levels = []
 
 
+#: The plugin's own settings, ``[attributes.light_level.settings]``, and their defaults.
+SETTINGS = {"frames": 3, "interval_s": 0.1}
+
+
 @hookimpl
 def affecta_attributes(config: Any) -> list[LightLevel]:
-    """The plugin's one attribute."""
-    return [LightLevel()]
+    """The plugin's one attribute, with its settings from the config (a bad one is an error
+    the app shows as this plugin's, and the attribute is left out)."""
+    section = config.attributes.get("light_level")
+    settings = dict(section.settings) if section is not None else {}
+    unknown = sorted(set(settings) - set(SETTINGS))
+    if unknown:
+        raise ValueError(f"unknown setting(s) {unknown}; the settings are {sorted(SETTINGS)}")
+    return [LightLevel(**{**SETTINGS, **settings})]
