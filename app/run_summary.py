@@ -40,6 +40,17 @@ def best_per_room(counts: list[VoteCount]) -> list[RoomBest]:
     return out
 
 
+def missing_readings(measurements: list[Any]) -> dict[str, int]:
+    """Per map dimension, how many of ``measurements`` lack its reading (only those that do):
+    an attribute missing in every sample is otherwise only in the log's error lines."""
+    missing: dict[str, int] = {}
+    for m in measurements:
+        for dim, value in m.raw.items():
+            if value is None:
+                missing[dim] = missing.get(dim, 0) + 1
+    return dict(sorted(missing.items()))
+
+
 def summarise(store: Store, *, run_id: int | None = None) -> dict[str, Any]:
     """Totals, this run's contexts and interactions, and the best behaviour per room."""
     totals = store.totals()
@@ -56,6 +67,7 @@ def summarise(store: Store, *, run_id: int | None = None) -> dict[str, Any]:
             "contexts": sorted({m.node for m in measurements}),
             "interactions": len(interactions),
             "votes": sum(1 for i in interactions if i.winner is not None),
+            "missing": missing_readings(measurements),
         }
         if run_id is not None
         else None,
@@ -88,6 +100,11 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
             f"this run: {run['measurements']} measurements in {len(contexts)} contexts "
             f"[{shown}], {run['interactions']} interactions, {run['votes']} votes"
         )
+        for dim, count in run.get("missing", {}).items():
+            lines.append(
+                f"missing: {dim} in {count} of {run['measurements']} measurements "
+                "(the log says why)"
+            )
     lines.append(
         f"store: {data['runs']} runs, {data['measurements']} measurements, "
         f"{data['interactions']} interactions, {data['votes']} votes"

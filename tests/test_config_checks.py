@@ -216,7 +216,7 @@ def test_a_plugins_own_settings_pass_through_and_the_apps_keys_stay_checked(tmp_
 
     text = (
         "[attributes.light_level]\nweight = 0.5\n"
-        "[attributes.light_level.settings]\nframes = 5\nmode = \"fast\"\n"
+        '[attributes.light_level.settings]\nframes = 5\nmode = "fast"\n'
     )
     config = load_config(_write(tmp_path, text))
     assert config.attributes["light_level"].settings == {"frames": 5, "mode": "fast"}

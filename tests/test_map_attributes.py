@@ -250,6 +250,12 @@ def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_wi
     assert all(m.raw["audio_level"] is None and m.raw["time_of_drive"] for m in after)
     assert all(np.isnan(m.vector[0]) and not np.isnan(m.vector[1]) for m in after)
     reason = "no loaded plugin provides it" if how == "plugin broken" else "disabled in the config"
+    from app.run_summary import format_summary, summarise
+
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        summary = summarise(store, run_id=after[0].run_id)
+    assert summary["run"]["missing"] == {"audio_level": 2}  # said after the run, not only logged
+    assert "missing: audio_level in 2 of 2 measurements" in format_summary(summary)
     assert f"attribute audio_level is {reason}" in caplog.text
     if how == "disabled":  # enabled again, the same map goes on measuring it
         _measure(state, with_audio, 1)

@@ -8,7 +8,7 @@ says how to wire the real ones.
 
 from __future__ import annotations
 
-from app.hardware.errors import HardwareError
+from app.hardware.errors import HardwareError, MotionRefused
 from app.hardware.robot import Robot, SimHandles, build_robot
 
-__all__ = ["HardwareError", "Robot", "SimHandles", "build_robot"]
+__all__ = ["HardwareError", "MotionRefused", "Robot", "SimHandles", "build_robot"]

@@ -1,4 +1,4 @@
-"""The one error a missing or broken device raises.
+"""The errors of the hardware layer: a missing or broken device, and a refused motion.
 
 A robot is assembled from parts a person plugs in, installs or grants access to; when one is
 missing, the useful message names the part and says how to fix it (``sudo apt install
@@ -23,4 +23,17 @@ class HardwareError(RuntimeError):
         message = f"{device}: {problem}"
         if fix:
             message += f" (fix: {fix})"
+        super().__init__(message)
+
+
+class MotionRefused(RuntimeError):
+    """A drive command the driver will not send; ``reason`` says why.
+
+    Reasons: ``"bump"`` (forward into a pressed bumper), ``"cliff"``, ``"wheel-drop"``,
+    ``"stale"`` (no fresh sensor frame), ``"link-down"``, ``"closed"``. A sampler that drives
+    catches it (``from app.hardware import MotionRefused``) and waits, or gives up the sample.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
         super().__init__(message)

@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 
 from app.clock import Clock, MonotonicClock
 from app.hardware import oi
-from app.hardware.errors import HardwareError
+from app.hardware.errors import HardwareError, MotionRefused
 
 if TYPE_CHECKING:
     from app.hardware.stop_guard import StopGuard
@@ -131,18 +131,6 @@ class PortBusy(OSError):
             f"{url} is in use by another program (another 'affecta run', the service, or "
             f"'affecta doctor'); stop it first, or see who has it with: fuser -v {url}"
         )
-
-
-class MotionRefused(RuntimeError):
-    """A drive command the driver will not send; ``reason`` says why.
-
-    Reasons: ``"bump"`` (forward into a pressed bumper), ``"cliff"``, ``"wheel-drop"``,
-    ``"stale"`` (no fresh sensor frame), ``"link-down"``, ``"closed"``.
-    """
-
-    def __init__(self, reason: str, message: str) -> None:
-        self.reason = reason
-        super().__init__(message)
 
 
 @dataclass(frozen=True)
