@@ -60,8 +60,11 @@ def _probability(value: Any) -> str | None:
 def _bounds(value: Any) -> str | None:
     if value is None:
         return None
-    low, high = value
-    return None if low < high else f"low must be below high, got [{low}, {high}]"
+    pairs = value if value and isinstance(value[0], tuple) else (value,)
+    for low, high in pairs:
+        if not low < high:
+            return f"low must be below high, got [{low}, {high}]"
+    return None
 
 
 def _room(value: Any) -> str | None:
@@ -180,8 +183,11 @@ class AttributeConfig:
     enabled: bool | None = None
     #: Importance weight in the map's distance (>= 0; applies to each of its dimensions).
     weight: float | None = field(default=None, metadata=_opt(_non_negative))
-    #: Raw readings at or below ``low`` map to 0, at or above ``high`` to 1 (clipped).
-    bounds: tuple[float, float] | None = field(default=None, metadata=_opt(_bounds))
+    #: Raw readings at or below ``low`` map to 0, at or above ``high`` to 1 (clipped): one
+    #: ``[low, high]`` for every dimension, or one per dimension (``[[0, 1500], [0, 4095]]``).
+    bounds: tuple[float, float] | tuple[tuple[float, float], ...] | None = field(
+        default=None, metadata=_opt(_bounds)
+    )
     #: Longest one sample may take, seconds on the robot's clock; over it the sample is missing.
     budget_s: float | None = field(default=None, metadata=_opt(_positive))
     #: ``[attributes.NAME.settings]``: the plugin's own settings, passed on unchecked (the
@@ -566,8 +572,9 @@ def _type_name(tp: Any) -> str:
         return " or ".join(_type_name(a) for a in typing.get_args(tp) if a is not type(None))
     if origin is tuple:
         args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"an array of {_type_name(args[0]).split(' ', 1)[-1]}s"
+        if len(args) == 2 and args[1] is Ellipsis:  # "an array of strings / arrays of 2 ..."
+            first, _, rest = _type_name(args[0]).split(" ", 1)[-1].partition(" ")
+            return f"an array of {first}s" + (f" {rest}" if rest else "")
         if len(set(args)) == 1:  # tuple[float, float]: "an array of 2 numbers"
             return f"an array of {len(args)} {_type_name(args[0]).split(' ', 1)[-1]}s"
         return "an array of " + ", ".join(_type_name(a) for a in args)

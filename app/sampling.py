@@ -215,18 +215,27 @@ def expand_bounds(bounds: Any, n: int, name: str) -> tuple[tuple[float, float], 
                 raise TypeError
         except (TypeError, ValueError, IndexError):
             raise SamplerError(
-                f"sampler {name!r}: bounds must be (low, high), got {bounds!r}"
+                f"sampler {name!r}: bounds must be (low, high), or one such pair for each of "
+                f"its {n} dimensions, got {bounds!r}"
             ) from None
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
             raise SamplerError(f"sampler {name!r}: bounds need finite low < high, got {bounds!r}")
         return low, high
 
-    if (
-        isinstance(bounds, Sequence)
-        and len(bounds) == n
-        and n > 1
-        and all(isinstance(b, Sequence) for b in bounds)
-    ):
+    def is_pairs(value: Any) -> bool:
+        return (
+            isinstance(value, Sequence)
+            and not isinstance(value, str)
+            and bool(value)
+            and all(isinstance(b, Sequence) and not isinstance(b, str) for b in value)
+        )
+
+    if is_pairs(bounds):
+        if len(bounds) != n:
+            raise SamplerError(
+                f"sampler {name!r}: {len(bounds)} bounds pairs for its {n} dimension(s), "
+                f"got {bounds!r}"
+            )
         return tuple(pair(b) for b in bounds)
     return (pair(bounds),) * n
 

@@ -224,3 +224,17 @@ def test_a_plugins_own_settings_pass_through_and_the_apps_keys_stay_checked(tmp_
         config_from_dict({"attributes": {"light_level": {"frames": 5}}})  # not in settings
     with pytest.raises(ConfigError, match=r"attributes\.x\.weight: expected a finite number"):
         config_from_dict({"attributes": {"x": {"weight": float("nan")}}})
+
+
+def test_a_multi_dimensional_attribute_takes_one_bounds_pair_per_dimension():
+    from app.plugins import load_plugins
+
+    per_dim = {"room_colour": {"bounds": [[-1.0, 1.0], [-0.5, 0.5]]}}
+    plugins = load_plugins(config_from_dict({"attributes": per_dim}), autoload=False)
+    assert plugins.attributes["room_colour"].bounds == ((-1.0, 1.0), (-0.5, 0.5))
+    with pytest.raises(ConfigError, match=r"low must be below high, got \[0\.5, -0\.5\]"):
+        config_from_dict({"attributes": {"room_colour": {"bounds": [[-1.0, 1.0], [0.5, -0.5]]}}})
+    three = {"room_colour": {"bounds": [[-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]}}
+    plugins = load_plugins(config_from_dict({"attributes": three}), autoload=False)
+    (info,) = [p for p in plugins.plugins if p.name == "room_colour"]
+    assert "3 bounds pairs for its 2 dimension(s)" in info.errors[0]
