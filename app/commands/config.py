@@ -32,5 +32,9 @@ def _show(args: argparse.Namespace) -> int:
         print(json.dumps(data, indent=2))
     else:
         print(f"# effective config (from {config.source})")
+        print(
+            "# [attributes.NAME] sections override an attribute plugin's own settings;"
+            " `affecta plugins` lists every attribute with the settings it will run with"
+        )
         print(to_toml(data), end="")
     return 0
