@@ -121,7 +121,8 @@ STUCK_TICK_S = 2.0
 
 
 class StuckTick(KeyboardInterrupt):
-    """A stop was asked for while one tick had been running for over :data:`STUCK_TICK_S`:
+    """A stop was asked for while one tick had been running for over :data:`STUCK_TICK_S`
+    inside a plugin's sampler call:
     the loop is unwound from the signal handler (the usual stop waits for the tick to end,
     which a blocking plugin never does), the robot is stopped and the store closed as for
     Ctrl-C. The message names what the tree was doing."""
@@ -523,6 +524,11 @@ class Runtime:
         tip = self.root.tip()
         return "the tree" if tip is None else repr(tip.name)
 
+    def _in_plugin_call(self) -> bool:
+        """Whether the tick is inside a plugin's sampler call now (where breaking out leaves
+        nothing half-done: the sample is abandoned, and the store is not being written)."""
+        return any(getattr(node, "in_plugin_call", False) is True for node in self.root.iterate())
+
     def _warn_slow_tick(self, seconds: float) -> None:
         now = time.monotonic()
         if now < self._slow_tick_quiet_until:
@@ -656,9 +662,14 @@ class Runtime:
             log.warning("signal %d: stopping the robot and closing the store", signo)
             self.stop()
             began = self._tick_began
-            if began is not None and time.monotonic() - began > STUCK_TICK_S:
+            if (
+                began is not None
+                and time.monotonic() - began > STUCK_TICK_S
+                and self._in_plugin_call()
+            ):
                 # the loop only sees the stop between ticks: one that never returns (a
-                # plugin's poll() blocking) would hold the app until a second signal
+                # plugin's poll() blocking) would hold the app until a second signal. Only
+                # inside a plugin's call: a slow store write must finish (journal, then map)
                 where = "" if frame is None else f" at {frame.f_code.co_filename}:{frame.f_lineno}"
                 raise StuckTick(
                     f"the tree was stuck in one tick for {time.monotonic() - began:.0f} s in "

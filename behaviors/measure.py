@@ -97,6 +97,11 @@ class MeasureContext(Step):
         return Status.SUCCESS
 
     @property
+    def in_plugin_call(self) -> bool:
+        """Whether a sampler (a plugin's code) is running now, inside this step's tick."""
+        return self._in_poll
+
+    @property
     def busy_with(self) -> str | None:
         """Whose sampler a stuck tick is in, or the last slow one ran (a poll over
         :data:`SLOW_POLL_S`): a plugin's, named for the runtime's report; None otherwise."""

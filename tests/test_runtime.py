@@ -413,3 +413,54 @@ def test_a_stop_during_a_tick_a_plugin_never_returns_from_breaks_out_and_names_i
     assert "affecta_stuck.py" in err
     with Store.open(store_path(state), create=False, readonly=True) as store:
         assert store.totals().runs == 1  # the store was closed cleanly and opens whole
+
+
+SLOW_STEP_TREE = '''
+import time
+import py_trees
+from py_trees.common import Status
+from behaviors.common import FinishRound
+from trees import guarded
+
+
+class SlowWrite(py_trees.behaviour.Behaviour):
+    """Stands for a store write on a slow SD card: app code, not a plugin's."""
+
+    def update(self):
+        time.sleep(4.0)
+        return Status.SUCCESS
+
+
+def create(config, mode):
+    task = py_trees.composites.Sequence("Slow round", memory=True,
+                                        children=[SlowWrite("Slow write"), FinishRound()])
+    return guarded(task, mode)
+'''
+
+
+def test_a_stop_during_a_long_tick_outside_a_plugin_waits_for_the_tick_to_finish(
+    tmp_path, monkeypatch, capsys
+):
+    """Breaking out is only safe inside a plugin's sampler call: elsewhere (a slow store
+    write, journal then map) the tick must finish, and the stop comes after it."""
+    import threading
+
+    from app.cli import main
+    from app.config import to_toml
+
+    (tmp_path / "slow_tree.py").write_text(SLOW_STEP_TREE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "slow_tree", raising=False)
+    config = tmp_path / "robot.toml"
+    config.write_text(to_toml({"tree": {"factory": "slow_tree:create"}}))
+    timer = threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    started = time.monotonic()
+    try:
+        code = main(["simulate", "--config", str(config), "--state", str(tmp_path / "state"),
+                     "--minutes", "10", "--no-web", "--quiet"])  # fmt: skip
+    finally:
+        timer.cancel()
+    err = capsys.readouterr().err
+    assert code == 130 and "stuck in one tick" not in err, err
+    assert time.monotonic() - started >= 4.0  # the slow step was let finish
