@@ -53,26 +53,25 @@ def add_state_option(parser: argparse.ArgumentParser, required: bool = False) ->
     )
 
 
-def seed_value(text: str) -> int:
-    """argparse ``type`` of a ``--seed``: an integer >= 0 (what numpy's seeding takes)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, not {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, not {value}")
-    return value
+def _integer_at_least_0(message: str) -> Callable[[str], int]:
+    """An argparse ``type``: an integer >= 0, refused with ``message``, not ``'-3'``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{message}, not {text!r}") from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"{message}, not {value}")
+        return value
+
+    return parse
 
 
-def count_value(text: str) -> int:
-    """argparse ``type`` of a count (``--last N``): an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, not {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, not {value}")
-    return value
+#: argparse ``type`` of a ``--seed``: an integer >= 0 (what numpy's seeding takes).
+seed_value = _integer_at_least_0("a seed is an integer >= 0")
+#: argparse ``type`` of a count (``--last N``): an integer >= 0.
+count_value = _integer_at_least_0("expected an integer >= 0")
 
 
 def positive_number(text: str) -> float:
