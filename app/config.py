@@ -60,7 +60,9 @@ def _probability(value: Any) -> str | None:
 def _bounds(value: Any) -> str | None:
     if value is None:
         return None
-    pairs = value if value and isinstance(value[0], tuple) else (value,)
+    if not value:
+        return "needs [low, high], or one [low, high] per dimension, got []"
+    pairs = value if isinstance(value[0], tuple) else (value,)
     for low, high in pairs:
         if not low < high:
             return f"low must be below high, got [{low}, {high}]"

@@ -528,8 +528,10 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         MapNormalisationError,
         attribute_mismatch,
         check_measured_like_before,
+        new_map_factory,
         with_unavailable_stand_ins,
     )
+    from app.memory import map_differences
     from app.plugins import load_plugins
     from app.store import Store, StoreError, resolve_state_dir, store_path
 
@@ -544,16 +546,19 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         with Store.open(path, create=False, readonly=True) as store:
             layout = store.map_layout()
             measured = store.latest_measured()
+            stored = store.latest_map() if layout is not None else None
     except StoreError as exc:
         return Check(name, False, f"not checked: {exc}", "see the state dir line")
-    if layout is None:
+    if layout is None or stored is None:
         return Check(name, True, "no map yet: the first run makes one of the attributes enabled")
+    dims, weights = layout
     try:
         plugins = load_plugins(config)
+        plugins.check_sections(config, accepted={dim.split(".", 1)[0] for dim in dims})
+        fitted = with_unavailable_stand_ins(plugins, layout)
+        expected = new_map_factory(config, fitted)()
     except ConfigError as exc:
         return Check(name, False, f"not checked: {exc}", "see the plugins line")
-    fitted = with_unavailable_stand_ins(plugins, layout)
-    dims, weights = layout
     mismatch = attribute_mismatch(dims, fitted.dimensions)
     if mismatch is not None:
         return Check(name, False, mismatch.message(folder).replace("\n", " "), "as it says")
@@ -563,6 +568,14 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
             False,
             f"the map's weights are {list(weights)}, the config's {fitted.weights}",
             "set [attributes.NAME] weight back to the map's, or start a new state directory",
+        )
+    differences = map_differences(stored, expected)  # the grid, learning rate, radius
+    if differences:
+        return Check(
+            name,
+            False,
+            f"the stored map's {'; '.join(differences)}",
+            "set [map] back to the stored map's, or start a new state directory",
         )
     try:
         check_measured_like_before(fitted.enabled, measured, folder)

@@ -360,6 +360,7 @@ def extend_store(
         if not store.has_map():
             raise StoreError(f"the store {src} holds no map yet: nothing to extend")
         cm = store.latest_map()
+        measured = dict(store.latest_measured() or {})
     new_dims = attribute.map_dimensions
     at = insertion_index(cm.attributes, new_dims, expected)
     extended = extend_map(cm, new_dims, attribute.weight, fill, index=at, seed=seed)
@@ -372,6 +373,9 @@ def extend_store(
                 "attribute": attribute.name,
                 "fill": fill,
                 "config": config_to_dict(config),
+                # how the kept dimensions were measured, and the new one will be: the next run
+                # checks its bounds against these, as it would in the old directory
+                "measured": {**measured, **measured_record([attribute], None)},
             },
         )
         out.add_snapshot(extended)

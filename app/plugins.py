@@ -118,6 +118,25 @@ class Plugins:
     plugins: tuple[PluginInfo, ...]
     #: Every accepted attribute by name, enabled or not, in map order (sorted by name).
     attributes: dict[str, Attribute] = field(default_factory=dict)
+    #: ``[attributes.NAME]`` sections no loaded plugin provides while some plugin has errors:
+    #: perhaps the broken plugin's. Accepted only for an attribute a stored map has (it is
+    #: then missing, see :mod:`app.map_attributes`); :meth:`check_sections` refuses the rest.
+    unclaimed_sections: tuple[str, ...] = ()
+
+    def check_sections(self, config: Config, accepted: Iterable[str] = ()) -> None:
+        """ConfigError for an unclaimed section not in ``accepted`` (a stored map's
+        attributes): with no map to go on with, a section for an attribute nothing measures
+        is a mistake, and a new map must not be made without what the config asks for."""
+        for name in self.unclaimed_sections:
+            if name in set(accepted):
+                continue
+            broken = ", ".join(p.name for p in self.plugins if p.errors or not p.loaded)
+            raise ConfigError(
+                config.source,
+                f"attributes.{name}",
+                f"no loaded plugin provides an attribute {name!r} (plugins with errors: "
+                f"{broken}; `affecta plugins` says why)",
+            )
 
     @property
     def enabled(self) -> tuple[Attribute, ...]:
@@ -169,7 +188,7 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
         c = _Candidate(name, __version__, BUILTIN_SOURCE, module)
         try:
             c.obj = importlib.import_module(module)
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
             c.error = f"cannot import {module}: {type(exc).__name__}: {exc}"
         out.append(c)
     return out
@@ -191,7 +210,7 @@ def _entry_point_candidates() -> list[_Candidate]:
         )
         try:
             c.obj = ep.load()
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
             c.error = f"cannot import {ep.value}: {type(exc).__name__}: {exc}"
         out.append(c)
     return out
@@ -235,9 +254,11 @@ def load_plugins(
     for c in candidates:
         infos.append(_register(pm, c, config, attributes, clashes))
     _drop_clashes(attributes, infos, clashes)
-    _check_config(config, attributes, infos)
+    unclaimed = _check_config(config, attributes, infos)
     ordered = {name: attributes[name] for name in sorted(attributes)}
-    return Plugins(manager=pm, plugins=tuple(infos), attributes=ordered)
+    return Plugins(
+        manager=pm, plugins=tuple(infos), attributes=ordered, unclaimed_sections=unclaimed
+    )
 
 
 def _refuse(c: _Candidate, problem: str) -> PluginInfo:
@@ -278,7 +299,7 @@ def _register(
         kwargs = {"config": config}
         try:
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:  # (a hook's sys.exit() is its error too)
             errors.append(f"affecta_attributes() raised {type(exc).__name__}: {exc}")
             continue
         if result is None:
@@ -289,6 +310,8 @@ def _register(
         for sampler in result:
             try:
                 attribute = _resolve(sampler, c.name, config)
+            except ConfigError:
+                raise  # the user's [attributes.NAME] is wrong, not the plugin: refuse the config
             except SamplerError as exc:
                 errors.append(f"sampler refused: {exc}")
                 continue
@@ -400,7 +423,10 @@ def _resolve(sampler: Any, plugin: str, config: Config) -> Attribute:
         )
     weight = check_weight(getattr(sampler, "weight", None), f"sampler {name!r}")
     if section.bounds is not None:
-        bounds = expand_bounds(section.bounds, len(bounds), name)
+        try:
+            bounds = expand_bounds(section.bounds, len(bounds), name)
+        except SamplerError as exc:
+            raise ConfigError(config.source, f"attributes.{name}.bounds", str(exc)) from None
     return Attribute(
         sampler=sampler,
         plugin=plugin,
@@ -416,26 +442,28 @@ def _resolve(sampler: Any, plugin: str, config: Config) -> Attribute:
 
 def _check_config(
     config: Config, attributes: dict[str, Attribute], infos: list[PluginInfo]
-) -> None:
+) -> tuple[str, ...]:
+    """ConfigError for a section naming an attribute no plugin provides; while some plugin has
+    errors, such sections are returned instead (they may be its: see ``unclaimed_sections``)."""
     failed = [p.name for p in infos if not p.loaded or p.errors]
+    unclaimed = []
     for name in config.attributes:
         if name in attributes:
             continue
         available = ", ".join(sorted(attributes)) or "(none)"
         problem = f"no plugin provides an attribute {name!r}; available: {available}"
         if failed:
-            # it may well be theirs: a broken plugin must not stop the robot by way of the
-            # config that sets it up (its attribute is then missing, see map_attributes)
             log.warning(
-                "%s: attributes.%s: %s; plugins with errors: %s, so it may be one of "
-                "theirs; the section is ignored",
+                "%s: attributes.%s: %s; plugins with errors: %s, so it may be one of theirs",
                 config.source,
                 name,
                 problem,
                 ", ".join(failed),
             )
+            unclaimed.append(name)
             continue
         raise ConfigError(config.source, f"attributes.{name}", problem)
+    return tuple(unclaimed)
 
 
 __all__ = [

@@ -378,6 +378,8 @@ class Runtime:
         if clock is None:
             clock = VirtualClock() if simulated else MonotonicClock()
         state = Path(state_dir)
+        if not store_path(state).exists():  # no map to go on with: refuse before making one
+            plugins.check_sections(config)
         state.mkdir(parents=True, exist_ok=True)
         hub = hub if hub is not None else EventHub()
         votebox = votebox if votebox is not None else VoteBox()
@@ -393,8 +395,11 @@ class Runtime:
                 closers.append(world.close)
             store = Store.open(store_path(state))
             closers.append(store.close)
-            # an attribute the map has and nothing measures now is missing, not a refusal
-            plugins = with_unavailable_stand_ins(plugins, store.map_layout())
+            # an attribute the map has and nothing measures now is missing, not a refusal;
+            # a section for one nothing measures that the map lacks is (see check_sections)
+            layout = store.map_layout()
+            plugins.check_sections(config, accepted=_attribute_names(layout))
+            plugins = with_unavailable_stand_ins(plugins, layout)
             check_stored_map(store, plugins, state)  # (a new attribute: says how to extend)
             attributes = plugins.enabled
             factory = new_map_factory(config, plugins)
@@ -496,7 +501,7 @@ class Runtime:
         self._tick_began = None
         t1 = time.perf_counter()
         if t1 - t0 > SLOW_TICK_S:
-            self._warn_slow_tick(t1 - t0)
+            self._warn_slow_tick(t1 - t0, since=t0)
         self._watchdog.feed()  # only a loop that keeps ticking keeps the service alive
         self.ticks += 1
         now = self.clock.now()
@@ -514,13 +519,19 @@ class Runtime:
         self.stats.add(t1 - t0, time.perf_counter() - t0)
         return self.root.status
 
-    def busy_with(self) -> str:
-        """What the tree is doing, as a person reads it: the tip, and for a measurement the
-        plugin whose sampler runs (what a stuck or slow tick is blamed on)."""
+    def busy_with(self, since: float | None = None) -> str:
+        """What the tree is doing, as a person reads it: the behaviour, and for a measurement
+        the plugin whose sampler runs (what a stuck tick is blamed on); with ``since`` (a
+        ``perf_counter`` time), the slow sampler poll that ended after it (a slow tick's)."""
         for node in self.root.iterate():  # (mid-tick, the tip is still the last tick's)
             detail = getattr(node, "busy_with", None)
             if isinstance(detail, str):
                 return f"{node.name!r} ({detail})"
+        if since is not None:
+            for node in self.root.iterate():
+                last = getattr(node, "last_poll", None)
+                if isinstance(last, tuple) and last[0] >= since:
+                    return f"{node.name!r} ({last[2]}, whose poll took {last[1]:.2f} s)"
         tip = self.root.tip()
         return "the tree" if tip is None else repr(tip.name)
 
@@ -529,7 +540,7 @@ class Runtime:
         nothing half-done: the sample is abandoned, and the store is not being written)."""
         return any(getattr(node, "in_plugin_call", False) is True for node in self.root.iterate())
 
-    def _warn_slow_tick(self, seconds: float) -> None:
+    def _warn_slow_tick(self, seconds: float, since: float) -> None:
         now = time.monotonic()
         if now < self._slow_tick_quiet_until:
             return
@@ -538,7 +549,7 @@ class Runtime:
             "one tick took %.2f s in %s: nothing else, the safety guard included, runs while a "
             "behaviour or plugin blocks (a sampler's poll() must return at once)",
             seconds,
-            self.busy_with(),
+            self.busy_with(since),
         )
 
     def _pass_time(self) -> None:
@@ -722,6 +733,11 @@ class Runtime:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _attribute_names(layout: tuple[tuple[str, ...], tuple[float, ...]] | None) -> set[str]:
+    """The attribute names of a stored map's dimensions (``time_of_drive``, ``room_colour``)."""
+    return set() if layout is None else {dim.split(".", 1)[0] for dim in layout[0]}
 
 
 def _nothing() -> None:

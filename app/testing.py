@@ -30,7 +30,7 @@ A tree's tests drive the real tree, store and driver tick by tick::
         finally:
             rt.close()
 
-``examples/affecta-my-tree`` is a worked example: a changed tree (``[tree] factory``) and its
+``examples/affecta-pause`` is a worked example: a changed tree (``[tree] factory``) and its
 tests.
 """
 
@@ -108,6 +108,9 @@ def as_attribute(
     from app import hookimpl
 
     plugin = plugin or type(sampler).__module__
+    if config is not None:  # only its own section: the others name attributes not loaded here
+        own = {k: v for k, v in config.attributes.items() if k == getattr(sampler, "name", None)}
+        config = dataclasses.replace(config, attributes=own)
 
     class _Plugin:
         @hookimpl

@@ -24,7 +24,8 @@ from behaviors.common import BUMPS_HANDLED, SAMPLE, Step
 
 log = logging.getLogger(__name__)
 
-#: A sampler poll slower than this (wall seconds) is what a slow tick is blamed on.
+#: A sampler poll slower than this (wall seconds) is remembered (``last_poll``): what a slow
+#: tick is blamed on.
 SLOW_POLL_S = 0.05
 
 
@@ -57,7 +58,8 @@ class MeasureContext(Step):
         self._run: SampleRun | None = None
         self._last_run: SampleRun | None = None  # (the run polled last, for busy_with)
         self._in_poll = False
-        self._last_poll_s = 0.0
+        #: (perf_counter at its end, seconds, whose) of the sampler poll that ran last
+        self.last_poll: tuple[float, float, str] | None = None
         self._taken: list[Sample] = []
 
     def on_start(self) -> None:
@@ -77,7 +79,9 @@ class MeasureContext(Step):
             sample = self._run.poll()
         finally:
             self._in_poll = False
-            self._last_poll_s = time.perf_counter() - began
+            ended = time.perf_counter()
+            if ended - began > SLOW_POLL_S:  # (only a slow one is ever asked about)
+                self.last_poll = (ended, ended - began, self._whose() or "a sampler")
         if sample is None:
             return Status.RUNNING
         if sample.faults:
@@ -103,15 +107,14 @@ class MeasureContext(Step):
 
     @property
     def busy_with(self) -> str | None:
-        """Whose sampler a stuck tick is in, or the last slow one ran (a poll over
-        :data:`SLOW_POLL_S`): a plugin's, named for the runtime's report; None otherwise."""
+        """Whose sampler a stuck tick is in now (a plugin's, for the runtime's report)."""
+        return self._whose() if self._in_poll else None
+
+    def _whose(self) -> str | None:
         called = None if self._last_run is None else self._last_run.last_called
-        if called is None or not (self._in_poll or self._last_poll_s > SLOW_POLL_S):
-            return None
-        return f"plugin {called.plugin}'s attribute {called.name}"
+        return None if called is None else f"plugin {called.plugin}'s attribute {called.name}"
 
     def on_stop(self, new_status: Status) -> None:
-        self._last_poll_s = 0.0
         if self._run is not None:
             self._run.cancel()  # idempotent; cancels the running sampler (wheels stop)
             self._run = None

@@ -31,6 +31,7 @@ from app.testing import open_runtime
         ({"web": {"max_streams_per_client": 1001}}, "web.max_streams_per_client"),
         ({"web": {"stream_timeout_s": 0.5}}, "web.stream_timeout_s"),
         ({"web": {"stream_timeout_s": "20"}}, "web.stream_timeout_s"),
+        ({"attributes": {"time_of_drive": {"bounds": []}}}, "attributes.time_of_drive.bounds"),
     ],
 )
 def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):
@@ -235,6 +236,5 @@ def test_a_multi_dimensional_attribute_takes_one_bounds_pair_per_dimension():
     with pytest.raises(ConfigError, match=r"low must be below high, got \[0\.5, -0\.5\]"):
         config_from_dict({"attributes": {"room_colour": {"bounds": [[-1.0, 1.0], [0.5, -0.5]]}}})
     three = {"room_colour": {"bounds": [[-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]}}
-    plugins = load_plugins(config_from_dict({"attributes": three}), autoload=False)
-    (info,) = [p for p in plugins.plugins if p.name == "room_colour"]
-    assert "3 bounds pairs for its 2 dimension(s)" in info.errors[0]
+    with pytest.raises(ConfigError, match=r"room_colour\.bounds: .*3 bounds pairs for its 2"):
+        load_plugins(config_from_dict({"attributes": three}), autoload=False)

@@ -422,3 +422,8 @@ def test_the_stored_map_is_checked_against_what_the_robot_measures_now(tmp_path,
     _, lines, _ = doctor_cli(capsys, "--config", str(other), "--state", str(state))
     found = line_of(lines, "stored map")
     assert found.startswith("✗") and "set [attributes.time_of_drive] bounds = " in found
+    smaller = write_config(
+        tmp_path, {**sim, "attributes": only_drive, "map": {"rows": 6}}, "g.toml"
+    )
+    _, lines, _ = doctor_cli(capsys, "--config", str(smaller), "--state", str(state))
+    assert line_of(lines, "stored map").startswith("✗ stored map: the stored map's grid is 10x10")

@@ -285,3 +285,61 @@ def test_a_learned_attribute_normalised_over_other_bounds_now_is_refused_with_th
         assert store.totals().runs == runs  # refused before a run was recorded
     same = quick_config(attributes={"time_of_drive": {"bounds": [low, high]}})
     _measure(state, same, 1)  # the same numbers, said explicitly: goes on
+
+
+def test_a_mistake_in_the_users_own_section_is_refused_not_turned_into_a_missing_attribute(
+    tmp_path, monkeypatch
+):
+    """A bounds pair too many for a built-in, or a section for an attribute whose plugin broke
+    on a robot with no map of it yet: both are the config's to fix. Neither may start a run
+    that makes a new map without the attribute the config asks for."""
+    import importlib
+
+    from app.config import ConfigError
+    from app.plugins import load_plugins
+    from app.testing import quick_config
+
+    two_pairs = {"time_of_drive": {"bounds": [[0.0, 30.0], [0.0, 30.0]]}}
+    with pytest.raises(ConfigError, match=r"attributes\.time_of_drive\.bounds: .*2 bounds pairs"):
+        load_plugins(quick_config(attributes=two_pairs))
+    real_import = importlib.import_module
+
+    def broken(name, *args):
+        if name == "plugins.audio_level":
+            raise ImportError("a dependency went missing in the upgrade")
+        return real_import(name, *args)
+
+    monkeypatch.setattr("app.plugins.importlib.import_module", broken)
+    with pytest.raises(ConfigError, match=r"attributes\.audio_level: no loaded plugin provides"):
+        _measure(tmp_path / "fresh", quick_config(attributes={"audio_level": {"enabled": True}}), 1)
+    assert not (tmp_path / "fresh" / "affecta.db").exists()
+
+
+def test_an_extended_map_keeps_the_bounds_check_and_its_order_for_missing_attributes(tmp_path):
+    """map extend copies how the kept dimensions were measured (a bounds change after it is
+    refused as before it), and places the new dimension where a run that has some of the
+    map's attributes missing will expect it."""
+    from app.cli import main
+    from app.config import to_toml
+    from app.map_attributes import MapNormalisationError
+    from app.store import Store, store_path
+    from app.testing import quick_config
+
+    learned = tmp_path / "learned"
+    colour = {"room_colour": {"enabled": True}}  # (quick_config measures time_of_drive only)
+    _measure(learned, quick_config(attributes=colour), 1)
+    config = tmp_path / "extend.toml"  # room colour now off, audio level added
+    off = {"enabled": False}
+    config.write_text(to_toml({"attributes": {"room_colour": off, "audio_level": {}}}))
+    extended = tmp_path / "extended"
+    assert main(["map", "extend", "--config", str(config), "--state", str(learned),
+                 "--attribute", "audio_level", "--to", str(extended)]) == 0  # fmt: skip
+    with Store.open(store_path(extended), create=False, readonly=True) as store:
+        dims = store.map_attributes()
+    assert dims == ("audio_level", "room_colour.cos", "room_colour.sin", "time_of_drive")
+    audio = {"audio_level": {"enabled": True}}
+    _measure(extended, quick_config(attributes=audio), 1)  # room colour missing: runs
+    _measure(extended, quick_config(attributes={**audio, **colour}), 1)  # all three: runs
+    wider = {**audio, "time_of_drive": {"bounds": [0.0, 600.0]}}
+    with pytest.raises(MapNormalisationError, match="time_of_drive"):
+        _measure(extended, quick_config(attributes=wider), 1)

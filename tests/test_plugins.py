@@ -379,3 +379,13 @@ def test_a_plugin_that_would_silently_provide_nothing_says_why(plugin, problem, 
     (info,) = plugins.plugins
     assert info.attributes == () and any(problem in e for e in info.errors), info.errors
     assert problem in caplog.text
+
+
+def test_a_plugin_that_calls_sys_exit_on_import_is_refused_not_the_end_of_the_app(
+    tmp_path, monkeypatch
+):
+    (tmp_path / "sys_exit_on_import.py").write_text("import sys\nsys.exit(4)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    plugins = load_plugins(autoload=False, builtins=(("quitter", "sys_exit_on_import"),))
+    (info,) = plugins.plugins
+    assert not info.loaded and "SystemExit" in info.errors[0]

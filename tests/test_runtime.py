@@ -362,7 +362,10 @@ def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
     from app.config import load_config
     from app.sim.world import SimWorld
 
+    # measured last (after time_of_drive), so the slow poll is the one that ends the sample
+    # and Measure context has finished by the time the tick is found slow
     slow = STUCK_PLUGIN.replace("time.sleep(3600)", "time.sleep(0.1)\n        return 0.5")
+    slow = slow.replace('name = "stuck"', 'name = "zzz_slow"')
     config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
     monkeypatch.setattr(runtime, "SLOW_TICK_S", 0.05)
     rt = runtime.Runtime.open(
@@ -370,11 +373,11 @@ def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
     )
     try:
         with caplog.at_level("WARNING", logger="app.runtime"):
-            rt.run(max_ticks=5, handle_signals=False)
+            rt.run(until=lambda r: r.counts.measurements >= 1, seconds=600, handle_signals=False)
     finally:
         rt.close()
     (warning,) = [r.getMessage() for r in caplog.records if "one tick took" in r.getMessage()]
-    assert "'Measure context' (plugin stuck's attribute stuck)" in warning
+    assert "'Measure context' (plugin stuck's attribute zzz_slow, whose poll took 0.1" in warning
 
 
 def quick_config_over(config):

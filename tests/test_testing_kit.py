@@ -46,3 +46,12 @@ def test_a_simulated_robot_from_a_config_is_seeded():
 
     assert np.array_equal(frame(4), frame(4))
     assert not np.array_equal(frame(4), frame(5))
+
+
+def test_a_sampler_runs_under_a_config_with_the_built_ins_sections():
+    """``quick_config`` (public beside ``run_sampler``) has sections for the built-ins, which
+    a lone sampler's check must not take for attributes nobody provides."""
+    from app.testing import run_sampler
+
+    (reading,) = run_sampler(Drive(), "6x5", config=quick_config())
+    assert reading == 1.0

@@ -83,6 +83,16 @@ FACTORIES = textwrap.dedent(
                                             children=[Speak("Hello."), Speak("Bye.")])
         return guarded(task, mode)
 
+    def exits(config, mode):
+        import sys
+        sys.exit(3)
+
+    def no_round_end(config, mode):
+        root = create_tree(config, mode)
+        task = root.children[1]
+        task.remove_child(task.children[-1])  # Finish round
+        return root
+
     NOT_CALLABLE = 3
     """
 )
@@ -107,6 +117,8 @@ def factories(tmp_path, monkeypatch):
         ("my_trees:unguarded", "first child is the SafetyGuard"),
         ("my_trees:guard_second", "first child is the SafetyGuard"),
         ("my_trees:two_speaks", "'Speak' (2x)"),
+        ("my_trees:exits", "called sys.exit(3)"),
+        ("my_trees:no_round_end", "the task has steps but no FinishRound"),
     ],
 )
 def test_a_tree_a_run_cannot_use_is_refused_naming_the_factory(factories, factory, message):

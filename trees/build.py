@@ -18,8 +18,9 @@ change it::
         return root
 
 Whatever it returns is checked before anything is opened (:func:`check_guarded`,
-:func:`~trees.factory.check_unique_names`): the safety guard must stay at the top, where it
-pre-empts whatever runs, and every behaviour needs its own name. Building a new task from
+:func:`~trees.factory.check_unique_names`, :func:`check_rounds_end`): the safety guard must
+stay at the top, where it pre-empts whatever runs, every behaviour needs its own name, and a
+task of steps must end its round with ``FinishRound``. Building a new task from
 scratch, wrap it with :func:`guarded`.
 """
 
@@ -33,6 +34,7 @@ import py_trees
 
 from app import modes
 from app.config import Config
+from behaviors.common import FinishRound, Step
 from behaviors.safety import SafetyGuard
 from trees.factory import check_unique_names, create_tree
 
@@ -90,8 +92,8 @@ def load_factory(spec: str) -> TreeFactory:
     module_name, _, attribute = spec.partition(":")
     try:
         module = importlib.import_module(module_name)
-    except Exception as exc:  # (an ImportError, or whatever the module raised on import)
-        raise TreeError(f"{where}: cannot import {module_name}: {exc}") from exc
+    except (Exception, SystemExit) as exc:  # (ImportError, whatever it raised, a sys.exit())
+        raise TreeError(f"{where}: cannot import {module_name}: {_said(exc)}") from exc
     factory: Any = module
     for part in attribute.split("."):
         factory = getattr(factory, part, None)
@@ -115,8 +117,8 @@ def build_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
         root = factory(config, mode)
     except TreeError:
         raise
-    except Exception as exc:
-        raise TreeError(f"{where}: {type(exc).__name__}: {exc}") from exc
+    except (Exception, SystemExit) as exc:  # (a sys.exit() must not end the app silently)
+        raise TreeError(f"{where}: {_said(exc)}") from exc
     if not isinstance(root, py_trees.behaviour.Behaviour):
         raise TreeError(f"{where}: returned {type(root).__name__}, not a py_trees behaviour")
     check_guarded(root, where)
@@ -124,4 +126,26 @@ def build_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
         check_unique_names(root)
     except ValueError as exc:
         raise TreeError(f"{where}: {exc}") from None
+    check_rounds_end(root, where)
     return root
+
+
+def check_rounds_end(root: py_trees.behaviour.Behaviour, where: str = "the tree") -> None:
+    """Refuse a tree whose task steps are never forgotten: a :class:`~behaviors.common.Step`
+    that succeeded is done for the round until :class:`~behaviors.common.FinishRound` ends
+    it, so without one the first round's steps stay done and the robot stands still."""
+    nodes = list(root.iterate())
+    if any(isinstance(n, Step) for n in nodes) and not any(
+        isinstance(n, FinishRound) for n in nodes
+    ):
+        raise TreeError(
+            f"{where}: the task has steps but no FinishRound: after the first round every step "
+            "would count as done and the robot would stand still; end the round's sequence "
+            "with behaviors.common.FinishRound()"
+        )
+
+
+def _said(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):
+        return f"called sys.exit({exc.code!r})"
+    return f"{type(exc).__name__}: {exc}"

@@ -26,7 +26,9 @@ def _show(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     # what a run checks beyond the file itself: every [attributes.NAME] has a plugin, and at
     # least one attribute is left enabled (so a config that shows is one a run accepts)
-    new_map_factory(config, load_plugins(config))
+    plugins = load_plugins(config)
+    plugins.check_sections(config)
+    new_map_factory(config, plugins)
     data = config_to_dict(config)
     if args.json:
         print(json.dumps(data, indent=2))
