@@ -202,6 +202,20 @@ def test_extend_store_refuses_an_existing_target_and_a_missing_source(tmp_path):
         )
 
 
+def _break_audio_level(monkeypatch):
+    """The built-in audio_level plugin fails to import, as after an upgrade gone wrong."""
+    import importlib
+
+    real_import = importlib.import_module
+
+    def broken(name, *args):
+        if name == "plugins.audio_level":
+            raise ImportError("a dependency went missing in the upgrade")
+        return real_import(name, *args)
+
+    monkeypatch.setattr("app.plugins.importlib.import_module", broken)
+
+
 def _measure(state, config, count):
     from app.testing import open_runtime
 
@@ -220,7 +234,6 @@ def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_wi
     """After an upgrade breaks a plugin (or the config disables its attribute), a robot that
     learned with it must still start: the attribute is missing in each new measurement, the
     map keeps its layout and what it learned, and a warning says why."""
-    import importlib
 
     from app.store import Store, store_path
     from app.testing import quick_config
@@ -229,14 +242,7 @@ def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_wi
     with_audio = quick_config(attributes={"audio_level": {"enabled": True}})
     _measure(state, with_audio, 2)
     if how == "plugin broken":
-        real_import = importlib.import_module
-
-        def broken(name, *args):
-            if name == "plugins.audio_level":
-                raise ImportError("a dependency went missing in the upgrade")
-            return real_import(name, *args)
-
-        monkeypatch.setattr("app.plugins.importlib.import_module", broken)
+        _break_audio_level(monkeypatch)
         now = with_audio  # its section still names audio_level: ignored, with a warning
     else:
         now = quick_config(attributes={"audio_level": {"enabled": False}})
@@ -293,7 +299,6 @@ def test_a_mistake_in_the_users_own_section_is_refused_not_turned_into_a_missing
     """A bounds pair too many for a built-in, or a section for an attribute whose plugin broke
     on a robot with no map of it yet: both are the config's to fix. Neither may start a run
     that makes a new map without the attribute the config asks for."""
-    import importlib
 
     from app.config import ConfigError
     from app.plugins import load_plugins
@@ -302,14 +307,7 @@ def test_a_mistake_in_the_users_own_section_is_refused_not_turned_into_a_missing
     two_pairs = {"time_of_drive": {"bounds": [[0.0, 30.0], [0.0, 30.0]]}}
     with pytest.raises(ConfigError, match=r"attributes\.time_of_drive\.bounds: .*2 bounds pairs"):
         load_plugins(quick_config(attributes=two_pairs))
-    real_import = importlib.import_module
-
-    def broken(name, *args):
-        if name == "plugins.audio_level":
-            raise ImportError("a dependency went missing in the upgrade")
-        return real_import(name, *args)
-
-    monkeypatch.setattr("app.plugins.importlib.import_module", broken)
+    _break_audio_level(monkeypatch)
     with pytest.raises(ConfigError, match=r"attributes\.audio_level: no loaded plugin provides"):
         _measure(tmp_path / "fresh", quick_config(attributes={"audio_level": {"enabled": True}}), 1)
     assert not (tmp_path / "fresh" / "affecta.db").exists()
