@@ -533,6 +533,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
     )
     from app.memory import map_differences
     from app.plugins import load_plugins
+    from app.sampling import Unavailable
     from app.store import Store, StoreError, resolve_state_dir, store_path
 
     name = "stored map"
@@ -581,7 +582,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         check_measured_like_before(fitted.enabled, measured, folder)
     except MapNormalisationError as exc:
         return Check(name, False, str(exc).replace("\n", " "), "as it says")
-    missing = [a.name for a in fitted.enabled if a.plugin == "(unavailable)"]
+    missing = [a.name for a in fitted.enabled if isinstance(a.sampler, Unavailable)]
     detail = f"its attributes {list(dims)} are what the robot measures"
     if missing:
         detail = (

@@ -17,10 +17,11 @@ thing, a sampler that breaks the protocol, a plugin or attribute name that is al
 each is logged with the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta
 plugins`` shows it) and that plugin (or sampler) is left out. Only a *configuration* naming an
 attribute no plugin provides is an error, a :class:`~app.config.ConfigError` at
-``attributes.NAME`` that lists the attributes there are, and only while no plugin failed (the
-section may be the failed plugin's: it is then ignored, with a warning). A robot that learned
-with an attribute whose plugin is broken now goes on with it missing
-(:func:`app.map_attributes.with_unavailable_stand_ins`).
+``attributes.NAME`` that lists the attributes there are. While some plugin has errors, such a
+section may be the broken plugin's: it is kept aside (:attr:`Plugins.unclaimed_sections`) and
+accepted only for an attribute a stored map has, which a run then has missing
+(:func:`app.map_attributes.with_unavailable_stand_ins`), so a broken plugin does not lock a
+robot out of what it learned.
 """
 
 from __future__ import annotations
@@ -127,8 +128,9 @@ class Plugins:
         """ConfigError for an unclaimed section not in ``accepted`` (a stored map's
         attributes): with no map to go on with, a section for an attribute nothing measures
         is a mistake, and a new map must not be made without what the config asks for."""
+        kept = set(accepted)
         for name in self.unclaimed_sections:
-            if name in set(accepted):
+            if name in kept:
                 continue
             broken = ", ".join(p.name for p in self.plugins if p.errors or not p.loaded)
             raise ConfigError(
@@ -344,8 +346,8 @@ def _register(
 
 def _hook_problems(pm: pluggy.PluginManager, c: _Candidate) -> list[str]:
     """What would make a just registered plugin silently provide nothing: a hook name affecta
-    does not have (a typo, pluggy's ``check_pending``), a hook function left unmarked, or no
-    hook at all (an entry point aimed at the wrong module)."""
+    does not have (a typo: what pluggy's ``check_pending`` finds, here per plugin), a hook
+    function left unmarked, or no hook at all (an entry point aimed at the wrong module)."""
     known = sorted(name for name, caller in vars(pm.hook).items() if caller.spec is not None)
     problems = []
     implemented = []

@@ -121,11 +121,10 @@ STUCK_TICK_S = 2.0
 
 
 class StuckTick(KeyboardInterrupt):
-    """A stop was asked for while one tick had been running for over :data:`STUCK_TICK_S`
-    inside a plugin's sampler call:
-    the loop is unwound from the signal handler (the usual stop waits for the tick to end,
-    which a blocking plugin never does), the robot is stopped and the store closed as for
-    Ctrl-C. The message names what the tree was doing."""
+    """A stop was asked for while one tick had run for over :data:`STUCK_TICK_S` inside a
+    plugin's sampler call. The loop is unwound from the signal handler (the usual stop waits
+    for the tick to end, which a blocking plugin never does); the robot is stopped and the
+    store closed as for Ctrl-C. The message names what the tree was doing."""
 
 
 #: Mixed into ``[runtime] seed`` for the tree's own generator (pair choices, turn angles), so
