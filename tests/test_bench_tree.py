@@ -50,7 +50,9 @@ def test_the_benchmark_splits_the_loop_into_app_and_simulated_hardware() -> None
     assert 200 <= result.ticks <= 201 and result.sensing == "query"  # (0.1 s steps, in float)
     assert 0 < result.hardware_us < result.loop_us  # the robot's physics and answers
     assert 0 < result.tree_us < result.app_loop_us <= result.loop_us
-    assert result.bare_shape_us < result.bare_full_us
+    # (which bare tree ticks more nodes is checked by count above, not by timing: 200 ticks of
+    # each under a busy CPU can come out either way)
+    assert result.bare_shape_us > 0 and result.bare_full_us > 0
     assert result.speed == result.simulated_s / result.wall_s
     assert result.cpu_speed == result.simulated_s / result.cpu_s
     assert result.reference_speed == result.cpu_speed * result.plain_8_us / REFERENCE_PLAIN_8_US
