@@ -187,7 +187,9 @@ def test_forward_refused_after_bump_reverse_and_turns_allowed(
     roomba.drive_straight(250)
     assert run_until(link, roomba, lambda: roomba.events, timeout=5.0)
     assert roomba.events[-1].kind == "bump-stop"
-    with pytest.raises(MotionRefused) as refused:
+    from app import hardware
+
+    with pytest.raises(hardware.MotionRefused) as refused:  # (what a plugin catches)
         roomba.drive_straight(100)
     assert refused.value.reason == "bump"
     with pytest.raises(MotionRefused):
