@@ -529,6 +529,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         attribute_mismatch,
         check_measured_like_before,
         new_map_factory,
+        require_something_measured,
         with_unavailable_stand_ins,
     )
     from app.memory import map_differences
@@ -537,29 +538,30 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
     from app.store import Store, StoreError, resolve_state_dir, store_path
 
     name = "stored map"
+    layout = measured = stored = None
     try:
         folder = resolve_state_dir(cli_state, config.store.state_dir)
         path = store_path(folder)
-        if not path.exists() or path.stat().st_size == 0:
-            return Check(
-                name, True, "no map yet: the first run makes one of the attributes enabled"
-            )
-        with Store.open(path, create=False, readonly=True) as store:
-            layout = store.map_layout()
-            measured = store.latest_measured()
-            stored = store.latest_map() if layout is not None else None
+        if path.exists() and path.stat().st_size > 0:
+            with Store.open(path, create=False, readonly=True) as store:
+                layout = store.map_layout()
+                measured = store.latest_measured()
+                stored = store.latest_map() if layout is not None else None
     except StoreError as exc:
         return Check(name, False, f"not checked: {exc}", "see the state dir line")
+    try:  # what Runtime.open checks, in its order
+        plugins = load_plugins(config, keep_unknown_sections=True)
+        names = set() if layout is None else {dim.split(".", 1)[0] for dim in layout[0]}
+        plugins.check_sections(config, accepted=names)
+        fitted = with_unavailable_stand_ins(plugins, layout)
+        expected = new_map_factory(config, fitted)()
+        if layout is not None:
+            require_something_measured(fitted, config)
+    except ConfigError as exc:
+        return Check(name, False, str(exc), "fix the config, or the plugin `affecta plugins` names")
     if layout is None or stored is None:
         return Check(name, True, "no map yet: the first run makes one of the attributes enabled")
     dims, weights = layout
-    try:
-        plugins = load_plugins(config)
-        plugins.check_sections(config, accepted={dim.split(".", 1)[0] for dim in dims})
-        fitted = with_unavailable_stand_ins(plugins, layout)
-        expected = new_map_factory(config, fitted)()
-    except ConfigError as exc:
-        return Check(name, False, f"not checked: {exc}", "see the plugins line")
     mismatch = attribute_mismatch(dims, fitted.dimensions)
     if mismatch is not None:
         return Check(name, False, mismatch.message(folder).replace("\n", " "), "as it says")
@@ -630,8 +632,8 @@ def check_plugins(config: Config) -> Check:
     from app.plugins import load_plugins
 
     name = "plugins"
-    try:
-        plugins = load_plugins(config)
+    try:  # (a section no plugin claims is the stored map check's to judge: it may be fine)
+        plugins = load_plugins(config, keep_unknown_sections=True)
     except ConfigError as exc:
         return Check(name, False, str(exc), "fix or remove that [attributes.NAME] section")
     broken = [p for p in plugins.plugins if p.errors or not p.loaded]

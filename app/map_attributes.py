@@ -46,6 +46,13 @@ def new_map_factory(config: Config, plugins: Plugins) -> Callable[[], ContextMap
             "attributes",
             "no attribute is enabled: a map needs at least one ([attributes.NAME] enabled = true)",
         )
+    if not any(w > 0 for w in weights):
+        raise ConfigError(
+            config.source,
+            "attributes",
+            "every enabled attribute has weight 0: nothing would tell rooms apart "
+            "(give one [attributes.NAME] weight > 0)",
+        )
 
     def factory() -> ContextMap:
         return ContextMap(
@@ -73,6 +80,8 @@ class AttributeMismatch:
     removed: tuple[str, ...]
     #: Same dimensions, other order (only possible if a map was written by other code).
     reordered: bool
+    #: Attributes in both whose dimensions differ (a plugin upgrade renamed them).
+    changed: tuple[str, ...] = ()
 
     def message(self, state_dir: str | os.PathLike[str] | None = None) -> str:
         """What differs and what to do about it, as a person reads it."""
@@ -82,7 +91,18 @@ class AttributeMismatch:
             f"the stored map{where} has the attributes {list(self.stored)}, "
             f"but the config measures {list(self.expected)}."
         ]
+        for name in self.changed:
+            lines.append(
+                f"  - {name}'s dimensions changed (the plugin was upgraded?): the map's "
+                f"{[d for d in self.stored if _attribute_of(d) == name]} are not the "
+                f"{[d for d in self.expected if _attribute_of(d) == name]} measured now. Go "
+                f"back to the plugin version the map learned with; or disable it "
+                f"([attributes.{name}] enabled = false) to go on with it missing; or start a "
+                "new map in another state directory."
+            )
         for name in self.added:
+            if name in self.changed:
+                continue
             lines.append(
                 f"  - {name} is new: keep what the map learned and add it with "
                 f"`affecta map extend --state {state} --attribute {name} --to NEWDIR`, "
@@ -90,6 +110,8 @@ class AttributeMismatch:
                 f"([attributes.{name}] enabled = false)."
             )
         for name in self.removed:
+            if name in self.changed:
+                continue
             lines.append(
                 f"  - {name} is in the map but not measured now: enable it again "
                 f"([attributes.{name}] enabled = true, and install its plugin if it is "
@@ -126,6 +148,7 @@ def attribute_mismatch(stored: Sequence[str], expected: Sequence[str]) -> Attrib
         added=added + changed,
         removed=removed + changed,
         reordered=sorted(s) == sorted(e),
+        changed=changed,
     )
 
 
@@ -167,7 +190,10 @@ def with_unavailable_stand_ins(
         if subs and len(subs) != len(members):
             continue  # not a layout this app writes: the mismatch check reports it
         if name in plugins.attributes:
-            reason = f"disabled in the config ([attributes.{name}] enabled = false)"
+            reason = (
+                f"disabled (by [attributes.{name}] enabled = false, or by its plugin's default: "
+                f"enabled = true measures it)"
+            )
         else:
             reason = "no loaded plugin provides it" + (
                 f" (plugins with errors: {failed}; `affecta plugins` says why)" if failed else ""
@@ -193,6 +219,27 @@ def with_unavailable_stand_ins(
     return dataclasses.replace(plugins, attributes=ordered)
 
 
+def require_something_measured(plugins: Plugins, config: Config) -> None:
+    """ConfigError when a stored map's stand-ins leave nothing with a weight to measure: the
+    robot would measure nothing the map's distance uses, round after round. Says which of the
+    map's attributes are missing and why, so the fix is the right one."""
+    real = [a for a in plugins.enabled if not isinstance(a.sampler, Unavailable) and a.weight > 0]
+    if real:
+        return
+    missing = [
+        f"{a.name} ({a.sampler.reason})"
+        for a in plugins.enabled
+        if isinstance(a.sampler, Unavailable)
+    ]
+    raise ConfigError(
+        config.source,
+        "attributes",
+        "nothing with a weight is measured now"
+        + (f": the stored map's {', '.join(missing)} cannot be" if missing else "")
+        + "; bring the plugin back, or enable an attribute the map has with a weight > 0",
+    )
+
+
 def measured_record(
     attributes: Sequence[Attribute], previous: Mapping[str, Any] | None
 ) -> dict[str, Any]:
@@ -206,7 +253,12 @@ def measured_record(
             if previous is not None and a.name in previous:
                 out[a.name] = previous[a.name]
             continue
-        out[a.name] = {"plugin": a.plugin, "unit": a.unit, "bounds": [list(b) for b in a.bounds]}
+        out[a.name] = {
+            "plugin": a.plugin,
+            "code": _code_of(a.sampler),
+            "unit": a.unit,
+            "bounds": [list(b) for b in a.bounds],
+        }
     return out
 
 
@@ -230,7 +282,15 @@ def check_measured_like_before(
         if isinstance(a.sampler, Unavailable) or not isinstance(before, dict):
             continue
         bounds = [list(b) for b in a.bounds]
-        if before.get("bounds") != bounds or before.get("unit") != a.unit:
+        if before.get("unit") != a.unit:  # (no bounds can make other units the same numbers)
+            problems.append(
+                f"  - {a.name}: the map learned it in {before.get('unit')!r} (plugin "
+                f"{before.get('plugin')!r}), the robot now measures it in {a.unit!r} (plugin "
+                f"{a.plugin!r}): go back to the plugin that measured it; or disable it "
+                f"([attributes.{a.name}] enabled = false) to go on with it missing; or start "
+                "a new map in another state directory"
+            )
+        elif before.get("bounds") != bounds:
             shown = _one_pair_if_same(before.get("bounds"))
             problems.append(
                 f"  - {a.name}: the map learned it in {before.get('unit')!r} normalised over "
@@ -238,18 +298,30 @@ def check_measured_like_before(
                 f"{a.display_bounds}: set [attributes.{a.name}] bounds = {shown} to go on with "
                 "this map, or start a new map in another state directory"
             )
-        elif before.get("plugin") != a.plugin:
+        elif before.get("plugin") != a.plugin or before.get("code", _code_of(a.sampler)) != (
+            _code_of(a.sampler)
+        ):
             log.warning(
-                "attribute %s was measured by plugin %r when the map learned it, now by %r",
+                "attribute %s was measured by plugin %r (%s) when the map learned it, now by "
+                "%r (%s): if that is not the same measurement, its readings and the map's do "
+                "not mix",
                 a.name,
                 before.get("plugin"),
+                before.get("code", "?"),
                 a.plugin,
+                _code_of(a.sampler),
             )
     if problems:
         raise MapNormalisationError(
             f"the stored map in {os.fspath(state_dir)} would be mixed with other numbers:\n"
             + "\n".join(problems)
         )
+
+
+def _code_of(sampler: Any) -> str:
+    """Which code measures an attribute: its sampler's class, by module and name."""
+    cls = type(sampler)
+    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 def _one_pair_if_same(bounds: Any) -> Any:
@@ -297,6 +369,13 @@ def extend_map(
     clash = [n for n in names if n in cm.attributes]
     if clash:
         raise ValueError(f"the map already has the attribute(s) {clash}")
+    has = sorted({_attribute_of(n) for n in names} & {_attribute_of(d) for d in cm.attributes})
+    if has:  # (an attribute whose dimensions were renamed: two copies could never be measured)
+        raise ValueError(
+            f"the map already has the attribute(s) {has}, with other dimensions: a map "
+            "measures an attribute once; go back to the plugin version it learned with, or "
+            "start a new map"
+        )
     if isinstance(weight, bool) or not isinstance(weight, int | float):
         raise ValueError(f"weight must be a number, got {weight!r}")
     if not (math.isfinite(weight) and weight >= 0):
@@ -395,5 +474,6 @@ __all__ = [
     "insertion_index",
     "measured_record",
     "new_map_factory",
+    "require_something_measured",
     "with_unavailable_stand_ins",
 ]

@@ -44,6 +44,7 @@ from app.sampling import (
     DEFAULT_BUDGET_S,
     Attribute,
     SamplerError,
+    SettingsError,
     check_sampler,
     check_weight,
     expand_bounds,
@@ -119,26 +120,29 @@ class Plugins:
     plugins: tuple[PluginInfo, ...]
     #: Every accepted attribute by name, enabled or not, in map order (sorted by name).
     attributes: dict[str, Attribute] = field(default_factory=dict)
-    #: ``[attributes.NAME]`` sections no loaded plugin provides while some plugin has errors:
-    #: perhaps the broken plugin's. Accepted only for an attribute a stored map has (it is
-    #: then missing, see :mod:`app.map_attributes`); :meth:`check_sections` refuses the rest.
+    #: ``[attributes.NAME]`` sections no loaded plugin provides, kept aside rather than
+    #: refused (while some plugin has errors, or when asked to): perhaps a broken or an
+    #: uninstalled plugin's. Accepted only for an attribute a stored map has (it is then
+    #: missing, see :mod:`app.map_attributes`); :meth:`check_sections` refuses the rest.
     unclaimed_sections: tuple[str, ...] = ()
 
     def check_sections(self, config: Config, accepted: Iterable[str] = ()) -> None:
         """ConfigError for an unclaimed section not in ``accepted`` (a stored map's
         attributes): with no map to go on with, a section for an attribute nothing measures
-        is a mistake, and a new map must not be made without what the config asks for."""
+        is a mistake (a typo, most often), and a new map must not be made without what the
+        config asks for."""
         kept = set(accepted)
         for name in self.unclaimed_sections:
-            if name in kept:
-                continue
-            broken = ", ".join(p.name for p in self.plugins if p.errors or not p.loaded)
-            raise ConfigError(
-                config.source,
-                f"attributes.{name}",
-                f"no loaded plugin provides an attribute {name!r} (plugins with errors: "
-                f"{broken}; `affecta plugins` says why)",
-            )
+            if name not in kept:
+                raise ConfigError(config.source, f"attributes.{name}", self._unclaimed(name))
+
+    def _unclaimed(self, name: str) -> str:
+        available = ", ".join(sorted(self.attributes)) or "(none)"
+        problem = f"no plugin provides an attribute {name!r}; available: {available}"
+        broken = ", ".join(p.name for p in self.plugins if p.errors or not p.loaded)
+        if broken:
+            problem += f" (plugins with errors: {broken}; `affecta plugins` says why)"
+        return problem
 
     @property
     def enabled(self) -> tuple[Attribute, ...]:
@@ -233,13 +237,17 @@ def load_plugins(
     autoload: bool | None = None,
     builtins: Sequence[tuple[str, str]] = BUILTIN_PLUGINS,
     extra: Iterable[tuple[str, Any]] = (),
+    keep_unknown_sections: bool = False,
 ) -> Plugins:
     """Find, register and check every plugin; resolve each attribute's settings from config.
 
     ``autoload`` (default: :func:`autoload_enabled`) says whether entry points are loaded;
     ``builtins`` are (plugin name, module) pairs; ``extra`` are (name, plugin object) pairs
-    registered after them. Raises :class:`ConfigError` only for an ``[attributes.NAME]``
-    section naming an attribute no loaded plugin provides.
+    registered after them. Raises :class:`ConfigError` for an ``[attributes.NAME]`` section
+    naming an attribute no loaded plugin provides, unless some plugin has errors or
+    ``keep_unknown_sections`` (a caller with a stored map at hand: then such sections are
+    :attr:`Plugins.unclaimed_sections`, for :meth:`Plugins.check_sections`), and for a
+    section whose own values are wrong (bounds, a plugin's settings it refuses).
     """
     config = config if config is not None else Config()
     if autoload is None:
@@ -256,7 +264,7 @@ def load_plugins(
     for c in candidates:
         infos.append(_register(pm, c, config, attributes, clashes))
     _drop_clashes(attributes, infos, clashes)
-    unclaimed = _check_config(config, attributes, infos)
+    unclaimed = _check_config(config, attributes, infos, keep=keep_unknown_sections)
     ordered = {name: attributes[name] for name in sorted(attributes)}
     return Plugins(
         manager=pm, plugins=tuple(infos), attributes=ordered, unclaimed_sections=unclaimed
@@ -301,6 +309,9 @@ def _register(
         kwargs = {"config": config}
         try:
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
+        except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
+            where = f"attributes.{exc.attribute}.settings"
+            raise ConfigError(config.source, where, f"plugin {c.name}: {exc}") from None
         except (Exception, SystemExit) as exc:  # (a hook's sys.exit() is its error too)
             errors.append(f"affecta_attributes() raised {type(exc).__name__}: {exc}")
             continue
@@ -311,7 +322,7 @@ def _register(
             continue
         for sampler in result:
             try:
-                attribute = _resolve(sampler, c.name, config)
+                attribute = _resolve(sampler, c.name, config, builtin=c.source == BUILTIN_SOURCE)
             except ConfigError:
                 raise  # the user's [attributes.NAME] is wrong, not the plugin: refuse the config
             except SamplerError as exc:
@@ -405,10 +416,16 @@ def _describe(plugin: Any) -> str:
     return getattr(plugin, "__name__", None) or type(plugin).__qualname__
 
 
-def _resolve(sampler: Any, plugin: str, config: Config) -> Attribute:
+def _resolve(sampler: Any, plugin: str, config: Config, *, builtin: bool = False) -> Attribute:
     """The sampler's declarations, checked, with the config's ``[attributes.NAME]`` applied."""
     name, unit, dims, bounds = check_sampler(sampler)
     section = config.attributes.get(name, AttributeConfig())
+    if builtin and section.settings:  # (the built-ins take none: a typo must not pass silently)
+        raise ConfigError(
+            config.source,
+            f"attributes.{name}.settings",
+            f"the built-in {name} has no settings of its own, got {sorted(section.settings)}",
+        )
     enabled = getattr(sampler, "enabled", True)
     if not isinstance(enabled, bool):
         raise SamplerError(f"sampler {name!r}: enabled must be true or false, got {enabled!r}")
@@ -443,27 +460,29 @@ def _resolve(sampler: Any, plugin: str, config: Config) -> Attribute:
 
 
 def _check_config(
-    config: Config, attributes: dict[str, Attribute], infos: list[PluginInfo]
+    config: Config, attributes: dict[str, Attribute], infos: list[PluginInfo], *, keep: bool
 ) -> tuple[str, ...]:
-    """ConfigError for a section naming an attribute no plugin provides; while some plugin has
-    errors, such sections are returned instead (they may be its: see ``unclaimed_sections``)."""
+    """ConfigError for a section naming an attribute no plugin provides; such sections are
+    returned instead while some plugin has errors (they may be its) or with ``keep`` (the
+    caller checks them against a stored map: :meth:`Plugins.check_sections`)."""
     failed = [p.name for p in infos if not p.loaded or p.errors]
     unclaimed = []
     for name in config.attributes:
         if name in attributes:
             continue
-        available = ", ".join(sorted(attributes)) or "(none)"
-        problem = f"no plugin provides an attribute {name!r}; available: {available}"
-        if failed:
-            log.warning(
-                "%s: attributes.%s: %s; plugins with errors: %s, so it may be one of theirs",
-                config.source,
-                name,
-                problem,
-                ", ".join(failed),
-            )
+        if keep or failed:
+            if failed:
+                log.warning(
+                    "%s: attributes.%s: no plugin provides it; plugins with errors: %s, so it "
+                    "may be one of theirs",
+                    config.source,
+                    name,
+                    ", ".join(failed),
+                )
             unclaimed.append(name)
             continue
+        available = ", ".join(sorted(attributes)) or "(none)"
+        problem = f"no plugin provides an attribute {name!r}; available: {available}"
         raise ConfigError(config.source, f"attributes.{name}", problem)
     return tuple(unclaimed)
 

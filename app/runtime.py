@@ -349,6 +349,7 @@ class Runtime:
             check_stored_map,
             measured_record,
             new_map_factory,
+            require_something_measured,
             with_unavailable_stand_ins,
         )
         from app.memory import Memory
@@ -368,9 +369,9 @@ class Runtime:
         table = configured_behavior_table(config)
         if (capped := table.speed_cap_note(config.robot.speed_limit_mm_s)) is not None:
             log.warning("behaviour table %s: %s", table.source, capped)
-        plugins = load_plugins(config)
-        attributes = plugins.enabled
-        factory = new_map_factory(config, plugins)
+        # (a section for an attribute no plugin provides may be an uninstalled plugin's that a
+        # stored map has: checked against the map below)
+        plugins = load_plugins(config, keep_unknown_sections=True)
         strategy = make_strategy(config.learning)  # (before the store: a refusal writes nothing)
         seed = config.runtime.seed
         rng = np.random.default_rng(None if seed is None else [seed, TREE_STREAM])
@@ -379,6 +380,7 @@ class Runtime:
         state = Path(state_dir)
         if not store_path(state).exists():  # no map to go on with: refuse before making one
             plugins.check_sections(config)
+            new_map_factory(config, plugins)  # (no attribute enabled, every weight 0)
         state.mkdir(parents=True, exist_ok=True)
         hub = hub if hub is not None else EventHub()
         votebox = votebox if votebox is not None else VoteBox()
@@ -401,7 +403,8 @@ class Runtime:
             plugins = with_unavailable_stand_ins(plugins, layout)
             check_stored_map(store, plugins, state)  # (a new attribute: says how to extend)
             attributes = plugins.enabled
-            factory = new_map_factory(config, plugins)
+            factory = new_map_factory(config, plugins)  # (nothing enabled, every weight 0)
+            require_something_measured(plugins, config)  # (the map's are all missing)
             previous = store.latest_measured() if store.has_map() else None
             check_measured_like_before(attributes, previous, state)
             record = {**config_to_dict(config), "measured": measured_record(attributes, previous)}

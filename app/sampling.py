@@ -275,6 +275,16 @@ def map_weights(attributes: Sequence[Attribute]) -> list[float]:
     return [a.weight for a in attributes for _ in a.map_dimensions]
 
 
+class SettingsError(ValueError):
+    """What a plugin's hook raises to refuse its own settings (``[attributes.NAME.settings]``):
+    the app shows it as a config error at that key (exit 2) instead of taking the plugin for
+    broken, so a typo in a setting is said, never turned into a missing attribute."""
+
+    def __init__(self, attribute: str, message: str) -> None:
+        self.attribute = attribute
+        super().__init__(message)
+
+
 class Unavailable:
     """Stands in for an attribute a stored map has and no loaded plugin measures now (its
     plugin failed to load, was uninstalled, or the attribute is disabled): every sample has it
@@ -526,6 +536,7 @@ __all__ = [
     "SampleRun",
     "Sampler",
     "SamplerError",
+    "SettingsError",
     "Unavailable",
     "check_reading",
     "check_sampler",

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
-from app.sampling import Sample, SampleRun
+from app.sampling import Sample, SampleRun, map_weights
 from behaviors.common import BUMPS_HANDLED, SAMPLE, Step
 
 log = logging.getLogger(__name__)
@@ -94,8 +94,15 @@ class MeasureContext(Step):
             return Status.RUNNING
         self._run = None
         combined = combine(self._taken)
-        if all(math.isnan(float(v)) for v in combined["vector"]):
-            log.warning("measure: every attribute is missing in this sample; measuring again")
+        weighted = [
+            float(v)
+            for v, w in zip(combined["vector"], map_weights(self.s.attributes), strict=True)
+            if w > 0
+        ]
+        if all(math.isnan(v) for v in weighted):  # (nothing the map's distance could use)
+            log.warning(
+                "measure: every attribute with a weight is missing in this sample; measuring again"
+            )
             return Status.FAILURE
         self.bb.set(SAMPLE, combined, overwrite=True)
         return Status.SUCCESS

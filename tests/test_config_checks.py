@@ -79,7 +79,8 @@ def _runs(state):
         (
             "[attributes.time_of_drive]\nenabled = false\n[attributes.audio_level]\n"
             "enabled = false\n[attributes.room_colour]\nenabled = false\n",
-            "attributes: no attribute is enabled",
+            # (the store learned all three: each would be missing, which leaves nothing)
+            "attributes: nothing with a weight is measured now: the stored map's audio_level",
         ),
     ],
 )

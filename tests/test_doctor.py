@@ -371,10 +371,12 @@ def test_a_plugin_that_fails_to_import_is_named(tmp_path, monkeypatch):
     assert "affecta plugins" in check.fix
 
 
-def test_attributes_section_for_no_plugin_is_reported():
+def test_attributes_section_for_no_plugin_is_reported(tmp_path):
+    """Reported by the stored-map check, which knows whether a stored map has the attribute
+    (an uninstalled plugin's leftover section is fine there); with no map it is a mistake."""
     config = config_from_dict({"attributes": {"no_such_attribute": {"weight": 1.0}}})
-    check = doctor.check_plugins(config)
-    assert not check.ok and "attributes.no_such_attribute" in check.detail
+    check = doctor.check_stored_map(config, str(tmp_path / "fresh"))
+    assert not check.ok and "attributes.no_such_attribute: no plugin provides" in check.detail
 
 
 # ---- robustness ---------------------------------------------------------------------------------

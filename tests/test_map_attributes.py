@@ -255,7 +255,7 @@ def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_wi
     assert all(m.raw["audio_level"] is not None for m in before)
     assert all(m.raw["audio_level"] is None and m.raw["time_of_drive"] for m in after)
     assert all(np.isnan(m.vector[0]) and not np.isnan(m.vector[1]) for m in after)
-    reason = "no loaded plugin provides it" if how == "plugin broken" else "disabled in the config"
+    reason = "no loaded plugin provides it" if how == "plugin broken" else "disabled (by [attri"
     from app.run_summary import format_summary, summarise
 
     with Store.open(store_path(state), create=False, readonly=True) as store:
@@ -308,7 +308,8 @@ def test_a_mistake_in_the_users_own_section_is_refused_not_turned_into_a_missing
     with pytest.raises(ConfigError, match=r"attributes\.time_of_drive\.bounds: .*2 bounds pairs"):
         load_plugins(quick_config(attributes=two_pairs))
     _break_audio_level(monkeypatch)
-    with pytest.raises(ConfigError, match=r"attributes\.audio_level: no loaded plugin provides"):
+    refused = r"attributes\.audio_level: no plugin provides an attribute 'audio_level'"
+    with pytest.raises(ConfigError, match=refused):
         _measure(tmp_path / "fresh", quick_config(attributes={"audio_level": {"enabled": True}}), 1)
     assert not (tmp_path / "fresh" / "affecta.db").exists()
 
@@ -341,3 +342,112 @@ def test_an_extended_map_keeps_the_bounds_check_and_its_order_for_missing_attrib
     wider = {**audio, "time_of_drive": {"bounds": [0.0, 600.0]}}
     with pytest.raises(MapNormalisationError, match="time_of_drive"):
         _measure(extended, quick_config(attributes=wider), 1)
+
+
+def _drop_builtin(monkeypatch, name):
+    """The built-in ``name`` is not installed at all (no error: simply absent)."""
+    from app import plugins
+
+    real = plugins._builtin_candidates
+    monkeypatch.setattr(
+        plugins, "_builtin_candidates", lambda builtins: real([b for b in builtins if b[0] != name])
+    )
+
+
+def test_an_uninstalled_plugins_leftover_section_is_fine_while_the_map_has_its_attribute(
+    tmp_path, monkeypatch
+):
+    from app.config import ConfigError
+    from app.store import Store, store_path
+    from app.testing import quick_config
+
+    state = tmp_path / "state"
+    with_audio = quick_config(attributes={"audio_level": {"enabled": True, "weight": 2.0}})
+    _measure(state, with_audio, 1)
+    _drop_builtin(monkeypatch, "audio_level")
+    _measure(state, with_audio, 1)  # its section is left in the config: runs, audio missing
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        assert store.measurements()[-1].raw["audio_level"] is None
+    with pytest.raises(ConfigError, match="no plugin provides an attribute 'audio_level'"):
+        _measure(tmp_path / "fresh", with_audio, 1)  # no map of it: the section is a mistake
+
+
+def test_a_robot_left_with_nothing_weighted_to_measure_is_told_the_real_reason(
+    tmp_path, monkeypatch
+):
+    """Only audio_level has a weight in this map; with its plugin broken the robot would
+    measure nothing the map can use. The refusal must say that, not 'enable an attribute'."""
+    from app.config import ConfigError
+    from app.testing import quick_config
+
+    state = tmp_path / "state"
+    only_audio = {"audio_level": {"enabled": True}, "time_of_drive": {"weight": 0.0}}
+    _measure(state, quick_config(attributes=only_audio), 1)
+    _break_audio_level(monkeypatch)
+    with pytest.raises(ConfigError) as info:
+        _measure(state, quick_config(attributes=only_audio), 1)
+    text = str(info.value)
+    assert "nothing with a weight is measured now" in text
+    assert (
+        "audio_level (no loaded plugin provides it" in text
+        and "no attribute is enabled" not in text
+    )
+
+
+def test_a_sample_with_only_weightless_readings_is_measured_again_not_a_crash(tmp_path):
+    """A weighted sampler that fails once leaves a sample the map's distance cannot use: the
+    robot measures again, as for an all-missing sample (it used to end the run)."""
+    from app.testing import open_runtime, quick_config
+
+    config = quick_config(
+        attributes={"audio_level": {"enabled": True}, "time_of_drive": {"weight": 0.0}}
+    )
+    rt = open_runtime(tmp_path, "explore", config=config, people=0)
+    try:
+        audio = next(a for a in rt.services.attributes if a.name == "audio_level")
+        real_poll, failed = audio.sampler.poll, []
+
+        def poll_failing_once():
+            if not failed:
+                failed.append(True)
+                raise OSError("the microphone dropped out")
+            return real_poll()
+
+        audio.sampler.poll = poll_failing_once
+        rt.run(until=lambda r: r.counts.measurements >= 1, seconds=600, handle_signals=False)
+        (measurement,) = rt.memory.store.measurements()
+    finally:
+        rt.close()
+    assert failed and measurement.raw["audio_level"] is not None
+
+
+def test_a_plugin_upgrade_that_renames_dimensions_gets_the_fixes_that_work():
+    from app.context_map import ContextMap
+    from app.map_attributes import attribute_mismatch, extend_map
+
+    mismatch = attribute_mismatch(("twod.a", "twod.b"), ("twod.x", "twod.y"))
+    assert mismatch is not None and mismatch.changed == ("twod",)
+    text = mismatch.message("S")
+    assert "twod's dimensions changed" in text and "enabled = false" in text
+    assert "map extend" not in text and "enable it again" not in text
+    cm = ContextMap(rows=2, cols=2, n_attributes=2, attributes=("twod.a", "twod.b"), seed=1)
+    with pytest.raises(ValueError, match=r"already has the attribute\(s\) \['twod'\]"):
+        extend_map(cm, ("twod.x", "twod.y"), 1.0)
+
+
+def test_a_learned_attributes_unit_changing_is_not_offered_a_bounds_fix(tmp_path):
+    from app.map_attributes import MapNormalisationError, check_measured_like_before
+    from app.testing import as_attribute
+
+    class Loudness:
+        name, unit, bounds, weight = "loudness", "sone", (0.0, 100.0), 1.0
+
+        def start(self, robot, clock): ...
+        def poll(self): ...
+        def cancel(self): ...
+
+    previous = {"loudness": {"plugin": "loud", "unit": "dB", "bounds": [[0.0, 100.0]]}}
+    with pytest.raises(MapNormalisationError) as info:
+        check_measured_like_before([as_attribute(Loudness())], previous, tmp_path)
+    assert "go back to the plugin that measured it" in str(info.value)
+    assert "bounds =" not in str(info.value)

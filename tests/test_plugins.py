@@ -389,3 +389,18 @@ def test_a_plugin_that_calls_sys_exit_on_import_is_refused_not_the_end_of_the_ap
     plugins = load_plugins(autoload=False, builtins=(("quitter", "sys_exit_on_import"),))
     (info,) = plugins.plugins
     assert not info.loaded and "SystemExit" in info.errors[0]
+
+
+def test_a_plugin_refusing_its_settings_is_a_config_error_and_built_ins_take_none():
+    from app.sampling import SettingsError
+
+    class Picky:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise SettingsError("size", "unknown setting(s) ['frame']")
+
+    with pytest.raises(ConfigError, match=r"attributes\.size\.settings: plugin picky: unknown"):
+        load_plugins(autoload=False, builtins=(), extra=[("picky", Picky())])
+    typo = config_from_dict({"attributes": {"audio_level": {"settings": {"window": 2}}}})
+    with pytest.raises(ConfigError, match=r"audio_level\.settings: the built-in audio_level has"):
+        load_plugins(typo, autoload=False)

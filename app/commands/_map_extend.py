@@ -66,7 +66,7 @@ def _extend(args: argparse.Namespace) -> int:
     from app.plugins import load_plugins
 
     config = config_from_args(args)
-    plugins = load_plugins(config)
+    plugins = load_plugins(config, keep_unknown_sections=True)  # (checked against the map)
     attribute = plugins.attributes.get(args.attribute)
     if attribute is None:
         available = ", ".join(plugins.attributes) or "(none)"

@@ -34,10 +34,11 @@ def test_its_settings_come_from_the_config():
     from affecta_light_level import affecta_attributes
 
     from app.config import config_from_dict
+    from app.sampling import SettingsError
 
     config = config_from_dict({"attributes": {"light_level": {"settings": {"frames": 5}}}})
     (sampler,) = affecta_attributes(config)
     assert (sampler.frames, sampler.interval_s) == (5, 0.1)
     typo = config_from_dict({"attributes": {"light_level": {"settings": {"frame": 5}}}})
-    with pytest.raises(ValueError, match=r"unknown setting\(s\) \['frame'\]"):
+    with pytest.raises(SettingsError, match=r"unknown setting\(s\) \['frame'\]"):
         affecta_attributes(typo)

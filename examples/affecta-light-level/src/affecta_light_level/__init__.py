@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from app import hookimpl
+from app.sampling import SettingsError
 
 __version__ = "0.1.0"
 
@@ -79,6 +80,8 @@ def affecta_attributes(config: Any) -> list[LightLevel]:
     section = config.attributes.get("light_level")
     settings = dict(section.settings) if section is not None else {}
     unknown = sorted(set(settings) - set(SETTINGS))
-    if unknown:
-        raise ValueError(f"unknown setting(s) {unknown}; the settings are {sorted(SETTINGS)}")
+    if unknown:  # (SettingsError: the app says it as a config error, not a broken plugin)
+        raise SettingsError(
+            "light_level", f"unknown setting(s) {unknown}; the settings are {sorted(SETTINGS)}"
+        )
     return [LightLevel(**{**SETTINGS, **settings})]
