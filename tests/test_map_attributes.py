@@ -451,3 +451,20 @@ def test_a_learned_attributes_unit_changing_is_not_offered_a_bounds_fix(tmp_path
         check_measured_like_before([as_attribute(Loudness())], previous, tmp_path)
     assert "go back to the plugin that measured it" in str(info.value)
     assert "bounds =" not in str(info.value)
+
+
+def test_config_show_with_a_state_judges_a_leftover_section_as_a_run_there_would(
+    tmp_path, monkeypatch, capsys
+):
+    from app.cli import main
+    from app.config import to_toml
+    from app.testing import quick_config
+
+    state = tmp_path / "state"
+    _measure(state, quick_config(attributes={"audio_level": {"enabled": True}}), 1)
+    _drop_builtin(monkeypatch, "audio_level")
+    config = tmp_path / "robot.toml"
+    config.write_text(to_toml({"attributes": {"audio_level": {"weight": 1.0}}}))
+    assert main(["config", "show", "--config", str(config)]) == 2
+    assert "no plugin provides an attribute 'audio_level'" in capsys.readouterr().err
+    assert main(["config", "show", "--config", str(config), "--state", str(state)]) == 0
