@@ -56,7 +56,16 @@ def summarise(store: Store, *, run_id: int | None = None) -> dict[str, Any]:
     totals = store.totals()
     measurements = store.measurements(run_id=run_id)
     interactions = store.interactions(run_id=run_id)
+    extended_from = next(
+        (
+            r.config.get("extended_from")
+            for r in store.runs()
+            if r.mode == "extend" and isinstance(r.config, dict)
+        ),
+        None,
+    )
     return {
+        "extended_from": extended_from,
         "runs": totals.runs,
         "measurements": totals.measurements,
         "interactions": totals.interactions,
@@ -109,6 +118,12 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
         f"store: {data['runs']} runs, {data['measurements']} measurements, "
         f"{data['interactions']} interactions, {data['votes']} votes"
     )
+    if data.get("extended_from"):
+        old = data["extended_from"]
+        lines.append(
+            f"the map was extended from {old}: the measurements and votes before that are "
+            f"there (affecta status --state {old}); this store holds the map and what came after"
+        )
     if not data["best"]:
         lines.append("best behaviour per room: no votes yet")
     for b in data["best"]:

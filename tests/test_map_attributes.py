@@ -314,7 +314,9 @@ def test_a_mistake_in_the_users_own_section_is_refused_not_turned_into_a_missing
     assert not (tmp_path / "fresh" / "affecta.db").exists()
 
 
-def test_an_extended_map_keeps_the_bounds_check_and_its_order_for_missing_attributes(tmp_path):
+def test_an_extended_map_keeps_the_bounds_check_and_its_order_for_missing_attributes(
+    tmp_path, capsys
+):
     """map extend copies how the kept dimensions were measured (a bounds change after it is
     refused as before it), and places the new dimension where a run that has some of the
     map's attributes missing will expect it."""
@@ -336,6 +338,9 @@ def test_an_extended_map_keeps_the_bounds_check_and_its_order_for_missing_attrib
     with Store.open(store_path(extended), create=False, readonly=True) as store:
         dims = store.map_attributes()
     assert dims == ("audio_level", "room_colour.cos", "room_colour.sin", "time_of_drive")
+    capsys.readouterr()
+    assert main(["status", "--state", str(extended)]) == 0  # says where the history is
+    assert f"the map was extended from {learned.resolve()}" in capsys.readouterr().out
     audio = {"audio_level": {"enabled": True}}
     _measure(extended, quick_config(attributes=audio), 1)  # room colour missing: runs
     _measure(extended, quick_config(attributes={**audio, **colour}), 1)  # all three: runs
