@@ -199,8 +199,8 @@ def with_unavailable_stand_ins(
                 f" (plugins with errors: {failed}; `affecta plugins` says why)" if failed else ""
             )
         log.warning(
-            "the stored map's attribute %s is %s: it is missing in every measurement until it "
-            "is measured again; the robot goes on with the others",
+            "the stored map's attribute %s is not measured now (%s): it is missing in every "
+            "measurement until it is measured again; the robot goes on with the others",
             name,
             reason,
         )
@@ -236,7 +236,8 @@ def require_something_measured(plugins: Plugins, config: Config) -> None:
         "attributes",
         "nothing with a weight is measured now"
         + (f": the stored map's {', '.join(missing)} cannot be" if missing else "")
-        + "; bring the plugin back, or enable an attribute the map has with a weight > 0",
+        + "; bring the plugin back, enable an attribute the map has with a weight > 0, or "
+        "start a new map in another state directory",
     )
 
 

@@ -262,7 +262,7 @@ def test_a_robot_that_learned_with_an_attribute_it_cannot_measure_now_goes_on_wi
         summary = summarise(store, run_id=after[0].run_id)
     assert summary["run"]["missing"] == {"audio_level": 2}  # said after the run, not only logged
     assert "missing: audio_level in 2 of 2 measurements" in format_summary(summary)
-    assert f"attribute audio_level is {reason}" in caplog.text
+    assert f"attribute audio_level is not measured now ({reason}" in caplog.text
     if how == "disabled":  # enabled again, the same map goes on measuring it
         _measure(state, with_audio, 1)
         with Store.open(store_path(state), create=False, readonly=True) as store:
@@ -470,6 +470,18 @@ def test_config_show_with_a_state_judges_a_leftover_section_as_a_run_there_would
     _drop_builtin(monkeypatch, "audio_level")
     config = tmp_path / "robot.toml"
     config.write_text(to_toml({"attributes": {"audio_level": {"weight": 1.0}}}))
-    assert main(["config", "show", "--config", str(config)]) == 2
-    assert "no plugin provides an attribute 'audio_level'" in capsys.readouterr().err
     assert main(["config", "show", "--config", str(config), "--state", str(state)]) == 0
+    monkeypatch.setenv("AFFECTA_STATE_DIR", str(state))  # as the service sets it
+    assert main(["config", "show", "--config", str(config)]) == 0  # the store a run would use
+    capsys.readouterr()
+    assert main(["plugins", "--config", str(config)]) == 0  # listed, the section set aside
+    assert "[attributes.audio_level]: no loaded plugin provides it" in capsys.readouterr().err
+    fresh = ["config", "show", "--config", str(config), "--state", str(tmp_path / "fresh")]
+    assert main(fresh) == 2  # no map of it there: the section is a mistake
+    assert "no plugin provides an attribute 'audio_level'" in capsys.readouterr().err
+    off = {"enabled": False}
+    config.write_text(
+        to_toml({"attributes": {"audio_level": {}, "time_of_drive": off, "room_colour": off}})
+    )
+    assert main(["config", "show", "--config", str(config)]) == 2  # as the run would refuse
+    assert "nothing with a weight is measured now" in capsys.readouterr().err

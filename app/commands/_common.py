@@ -14,7 +14,11 @@ from app.config import Config, load_config
 
 if TYPE_CHECKING:
     from app.learning import Strategy
+    from app.plugins import Plugins
     from app.store import Store
+
+#: A stored map's dimension names and weights (:meth:`app.store.Store.map_layout`).
+Layout = tuple[tuple[str, ...], tuple[float, ...]]
 
 log = logging.getLogger(__name__)
 
@@ -22,6 +26,31 @@ log = logging.getLogger(__name__)
 def config_from_args(args: argparse.Namespace) -> Config:
     """The effective config: ``--config``, else ``$AFFECTA_CONFIG``, else the defaults."""
     return load_config(getattr(args, "config", None))
+
+
+def plugins_for_state(config: Config, state: str | None) -> tuple[Plugins, Layout | None]:
+    """The plugins, with their config sections judged as a run on the state directory would
+    (``--state``, else ``$AFFECTA_STATE_DIR``, else the config's, else the user's): a
+    section for an attribute no loaded plugin provides is fine while that store's map has the
+    attribute (an uninstalled or broken plugin's leftover), and a ConfigError otherwise. Also
+    the stored map's layout (None without a map)."""
+    from app.plugins import load_plugins
+    from app.store import Store, StoreError, resolve_state_dir, store_path
+
+    plugins = load_plugins(config, keep_unknown_sections=True)
+    layout = None
+    try:
+        path = store_path(resolve_state_dir(state, config.store.state_dir, create=False))
+        if path.is_file() and path.stat().st_size > 0:
+            with Store.open(path, create=False, readonly=True) as store:
+                layout = store.map_layout()
+    except StoreError as exc:
+        from app.cli import UserError
+
+        raise UserError(str(exc)) from None
+    names = set() if layout is None else {dim.split(".", 1)[0] for dim in layout[0]}
+    plugins.check_sections(config, accepted=names)
+    return plugins, layout
 
 
 def strategy_for_store(store: Store, config: Config) -> Strategy:

@@ -6,7 +6,7 @@ import argparse
 import json
 
 from app.cli import add_config_option
-from app.commands._common import config_from_args
+from app.commands._common import config_from_args, plugins_for_state
 from app.config import config_to_dict, to_toml
 
 
@@ -19,26 +19,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument(
         "--state",
         metavar="DIR",
-        help="judge the attribute sections as a run on this state directory would: a section "
-        "for an attribute its stored map has is fine even with that plugin gone",
+        help="judge the attribute sections as a run on this state directory would (default: "
+        "$AFFECTA_STATE_DIR, else the config's, else the user state dir): a section for an "
+        "attribute its stored map has is fine even with that plugin gone",
     )
     show.set_defaults(handler=_show)
 
 
 def _show(args: argparse.Namespace) -> int:
-    from app.map_attributes import new_map_factory, with_unavailable_stand_ins
-    from app.plugins import load_plugins
+    from app.map_attributes import (
+        new_map_factory,
+        require_something_measured,
+        with_unavailable_stand_ins,
+    )
 
     config = config_from_args(args)
-    # what a run checks beyond the file itself: every [attributes.NAME] has a plugin (or is
-    # an attribute the stored map has), and at least one attribute is left enabled (so a
-    # config that shows is one a run accepts)
-    layout = _stored_layout(args.state) if args.state is not None else None
-    plugins = load_plugins(config, keep_unknown_sections=True)
-    plugins.check_sections(
-        config, accepted=() if layout is None else {d.split(".", 1)[0] for d in layout[0]}
-    )
-    new_map_factory(config, with_unavailable_stand_ins(plugins, layout))
+    # what a run on the state directory checks beyond the file itself: every
+    # [attributes.NAME] has a plugin (or is an attribute the stored map has), and something
+    # with a weight is measured (so a config that shows is one a run there accepts)
+    plugins, layout = plugins_for_state(config, args.state)
+    fitted = with_unavailable_stand_ins(plugins, layout)
+    new_map_factory(config, fitted)
+    if layout is not None:
+        require_something_measured(fitted, config)
     data = config_to_dict(config)
     if args.json:
         print(json.dumps(data, indent=2))
@@ -50,17 +53,3 @@ def _show(args: argparse.Namespace) -> int:
         )
         print(to_toml(data), end="")
     return 0
-
-
-def _stored_layout(state: str) -> tuple[tuple[str, ...], tuple[float, ...]] | None:
-    from app.cli import UserError
-    from app.store import Store, StoreError, store_path
-
-    path = store_path(state)
-    if not path.is_file():
-        raise UserError(f"no store in {state}")
-    try:
-        with Store.open(path, create=False, readonly=True) as store:
-            return store.map_layout()
-    except StoreError as exc:
-        raise UserError(str(exc)) from None

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import TYPE_CHECKING
 
 from app.cli import add_config_option
-from app.commands._common import config_from_args
+from app.commands._common import config_from_args, plugins_for_state
 
 if TYPE_CHECKING:
     from app.plugins import PluginInfo
@@ -23,6 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("plugins", help="list the attribute plugins and what they measure")
     add_config_option(parser)
     parser.add_argument(
+        "--state",
+        metavar="DIR",
+        help="judge [attributes.NAME] sections against this state directory's stored map, as "
+        "a run there would (default: $AFFECTA_STATE_DIR, else the config's, else the user's)",
+    )
+    parser.add_argument(
         "--json",
         action="store_true",
         help="print a JSON array of plugins (name, version, source, attributes, errors)",
@@ -31,10 +38,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _plugins(args: argparse.Namespace) -> int:
-    from app.plugins import load_plugins
-
     config = config_from_args(args)
-    plugins = load_plugins(config)
+    plugins, _ = plugins_for_state(config, args.state)  # (a leftover section a run accepts)
+    for name in plugins.unclaimed_sections:
+        print(
+            f"# [attributes.{name}]: no loaded plugin provides it; the stored map has it, so a "
+            "run goes on with it missing",
+            file=sys.stderr,
+        )
     if args.json:
         print(json.dumps([p.to_json() for p in plugins.plugins], indent=2))
     else:
