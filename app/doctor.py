@@ -528,6 +528,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         MapNormalisationError,
         attribute_mismatch,
         check_measured_like_before,
+        layout_attributes,
         new_map_factory,
         require_something_measured,
         with_unavailable_stand_ins,
@@ -551,8 +552,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         return Check(name, False, f"not checked: {exc}", "see the state dir line")
     try:  # what Runtime.open checks, in its order
         plugins = load_plugins(config, keep_unknown_sections=True)
-        names = set() if layout is None else {dim.split(".", 1)[0] for dim in layout[0]}
-        plugins.check_sections(config, accepted=names)
+        plugins.check_sections(config, accepted=layout_attributes(layout))
         fitted = with_unavailable_stand_ins(plugins, layout)
         expected = new_map_factory(config, fitted)()
         if layout is not None:

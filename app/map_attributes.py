@@ -160,6 +160,12 @@ class MapLayoutError(StoreError):
         super().__init__(mismatch.message(state_dir))
 
 
+def layout_attributes(layout: tuple[Sequence[str], Sequence[float]] | None) -> set[str]:
+    """The attribute names of a stored map's dimensions (``room_colour`` for
+    ``room_colour.cos``); empty without a map. What an unclaimed config section is judged by."""
+    return set() if layout is None else {_attribute_of(dim) for dim in layout[0]}
+
+
 def with_unavailable_stand_ins(
     plugins: Plugins, layout: tuple[Sequence[str], Sequence[float]] | None
 ) -> Plugins:
@@ -473,6 +479,7 @@ __all__ = [
     "extend_map",
     "extend_store",
     "insertion_index",
+    "layout_attributes",
     "measured_record",
     "new_map_factory",
     "require_something_measured",

@@ -347,6 +347,7 @@ class Runtime:
         from app.map_attributes import (
             check_measured_like_before,
             check_stored_map,
+            layout_attributes,
             measured_record,
             new_map_factory,
             require_something_measured,
@@ -399,7 +400,7 @@ class Runtime:
             # an attribute the map has and nothing measures now is missing, not a refusal;
             # a section for one nothing measures that the map lacks is (see check_sections)
             layout = store.map_layout()
-            plugins.check_sections(config, accepted=_attribute_names(layout))
+            plugins.check_sections(config, accepted=layout_attributes(layout))
             plugins = with_unavailable_stand_ins(plugins, layout)
             check_stored_map(store, plugins, state)  # (a new attribute: says how to extend)
             attributes = plugins.enabled
@@ -735,11 +736,6 @@ class Runtime:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _attribute_names(layout: tuple[tuple[str, ...], tuple[float, ...]] | None) -> set[str]:
-    """The attribute names of a stored map's dimensions (``time_of_drive``, ``room_colour``)."""
-    return set() if layout is None else {dim.split(".", 1)[0] for dim in layout[0]}
 
 
 def _nothing() -> None:

@@ -34,6 +34,7 @@ def plugins_for_state(config: Config, state: str | None) -> tuple[Plugins, Layou
     section for an attribute no loaded plugin provides is fine while that store's map has the
     attribute (an uninstalled or broken plugin's leftover), and a ConfigError otherwise. Also
     the stored map's layout (None without a map)."""
+    from app.map_attributes import layout_attributes
     from app.plugins import load_plugins
     from app.store import Store, StoreError, resolve_state_dir, store_path
 
@@ -48,8 +49,7 @@ def plugins_for_state(config: Config, state: str | None) -> tuple[Plugins, Layou
         from app.cli import UserError
 
         raise UserError(str(exc)) from None
-    names = set() if layout is None else {dim.split(".", 1)[0] for dim in layout[0]}
-    plugins.check_sections(config, accepted=names)
+    plugins.check_sections(config, accepted=layout_attributes(layout))
     return plugins, layout
 
 

@@ -9,10 +9,9 @@ only read (see :mod:`app.map_attributes` for why it is a copy).
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 from app.cli import UserError, add_config_option, seed_value
-from app.commands._common import config_from_args
+from app.commands._common import config_from_args, plugins_for_state
 from app.store import StoreError, resolve_state_dir
 
 
@@ -45,28 +44,12 @@ def register_extend(actions: argparse._SubParsersAction) -> None:
     extend.set_defaults(handler=_extend)
 
 
-def stored_order(state: object, plugins: Any, config: Any) -> tuple[str, ...]:
-    """The dimensions a run on ``state``'s map will measure: the enabled attributes' and, in
-    their places, the map's attributes that are missing now."""
-    from app.map_attributes import with_unavailable_stand_ins
-    from app.store import Store, store_path
-
-    path = store_path(str(state))
-    if not path.is_file():
-        return tuple(plugins.dimensions)
-    with Store.open(path, create=False, readonly=True) as store:
-        layout = store.map_layout()
-    if layout is not None:
-        plugins.check_sections(config, accepted={dim.split(".")[0] for dim in layout[0]})
-    return tuple(with_unavailable_stand_ins(plugins, layout).dimensions)
-
-
 def _extend(args: argparse.Namespace) -> int:
-    from app.map_attributes import extend_store
-    from app.plugins import load_plugins
+    from app.map_attributes import extend_store, with_unavailable_stand_ins
 
     config = config_from_args(args)
-    plugins = load_plugins(config, keep_unknown_sections=True)  # (checked against the map)
+    # (a section for an attribute nobody provides is judged against the map, as a run does)
+    plugins, layout = plugins_for_state(config, args.state)
     attribute = plugins.attributes.get(args.attribute)
     if attribute is None:
         available = ", ".join(plugins.attributes) or "(none)"
@@ -84,7 +67,7 @@ def _extend(args: argparse.Namespace) -> int:
         source = resolve_state_dir(args.state, config.store.state_dir, create=False)
         # the order a run will expect: the map's attributes it does not measure now stay
         # where they are (as the run's stand-ins do), or no run could use the new map
-        expected = stored_order(source, plugins, config)
+        expected = with_unavailable_stand_ins(plugins, layout).dimensions
         extended = extend_store(
             source,
             args.to,
