@@ -116,6 +116,9 @@ class Counts:
 
 #: A tick longer than this (wall seconds) is logged, naming what ran: the robot could not react.
 SLOW_TICK_S = 1.0
+#: After a slow-tick warning, further ones are held back this long (wall seconds), so a plugin
+#: that is always slow does not flood the log.
+SLOW_TICK_QUIET_S = 60.0
 #: A SIGINT/SIGTERM during a tick that has run this long breaks out of it (see StuckTick).
 STUCK_TICK_S = 2.0
 
@@ -547,7 +550,7 @@ class Runtime:
         now = time.monotonic()
         if now < self._slow_tick_quiet_until:
             return
-        self._slow_tick_quiet_until = now + 60.0
+        self._slow_tick_quiet_until = now + SLOW_TICK_QUIET_S
         log.warning(
             "one tick took %.2f s in %s: nothing else, the safety guard included, runs while a "
             "behaviour or plugin blocks (a sampler's poll() must return at once)",

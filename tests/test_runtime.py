@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
 import signal
 import sys
 import time
@@ -364,10 +365,14 @@ def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
 
     # measured last (after time_of_drive), so the slow poll is the one that ends the sample
     # and Measure context has finished by the time the tick is found slow
-    slow = STUCK_PLUGIN.replace("time.sleep(3600)", "time.sleep(0.1)\n        return 0.5")
+    slow = STUCK_PLUGIN.replace("time.sleep(3600)", "time.sleep(0.5)\n        return 0.5")
     slow = slow.replace('name = "stuck"', 'name = "zzz_slow"')
     config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
-    monkeypatch.setattr(runtime, "SLOW_TICK_S", 0.05)
+    # the limit sits well under the slow poll but over an ordinary tick, even on a loaded CI
+    # machine (where a first time_of_drive tick once took 0.15 s)
+    monkeypatch.setattr(runtime, "SLOW_TICK_S", 0.3)
+    # every slow tick is logged, so a slow earlier tick cannot hold back the one under test
+    monkeypatch.setattr(runtime, "SLOW_TICK_QUIET_S", 0.0)
     rt = runtime.Runtime.open(
         quick_config_over(config), "explore", state_dir=tmp_path / "state", world=SimWorld("2x3")
     )
@@ -376,8 +381,14 @@ def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
             rt.run(until=lambda r: r.counts.measurements >= 1, seconds=600, handle_signals=False)
     finally:
         rt.close()
-    (warning,) = [r.getMessage() for r in caplog.records if "one tick took" in r.getMessage()]
-    assert "'Measure context' (plugin stuck's attribute zzz_slow, whose poll took 0.1" in warning
+    warnings = [r.getMessage() for r in caplog.records if "one tick took" in r.getMessage()]
+    took = [(float(re.search(r"one tick took ([0-9.]+) s", w)[1]), w) for w in warnings]  # type: ignore[index]
+    # the tick that held the 0.5 s poll: whatever else a loaded machine made slow, it must
+    # blame the plugin whose poll it was, not time_of_drive, which ran earlier in the sample
+    (warning,) = [w for seconds, w in took if seconds >= 0.5]
+    assert "'Measure context' (plugin stuck's attribute zzz_slow, whose poll took " in warning
+    poll = float(re.search(r"whose poll took ([0-9.]+) s", warning)[1])  # type: ignore[index]
+    assert poll >= 0.5
 
 
 def quick_config_over(config):
