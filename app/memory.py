@@ -192,18 +192,23 @@ class Memory:
         strategy: str,
         person: str | None = None,
         room: str | None = None,
+        interrupted: int = 0,
     ) -> int:
         """Record two behaviours shown at ``node`` (in the order performed) and the vote.
 
         ``winner`` is the preferred *behaviour* (one of ``shown``), or None when nobody voted:
         then only the interaction is recorded and the map is left alone. Returns the
-        interaction id. The row and the vote event are one transaction.
+        interaction id. The row and the vote event are one transaction. ``interrupted``: how
+        many performances of the pair the safety guard broke off before the question (each was
+        shown again from its start).
         """
         with self._lock:
             self._check_open()
             node, shown, winner = self._check_interaction(node, shown, winner)
             _check_label("source", source)
             _check_label("strategy", strategy)
+            if isinstance(interrupted, bool) or not isinstance(interrupted, int) or interrupted < 0:
+                raise ValueError(f"interrupted must be a count >= 0, got {interrupted!r}")
             loser = None
             if winner is not None:
                 loser = shown[1] if winner == shown[0] else shown[0]
@@ -224,6 +229,7 @@ class Memory:
                     person=person,
                     room=room,
                     event_seq=seq,
+                    interrupted=interrupted,
                 )
             if winner is not None and loser is not None:
                 self._cm.record_vote(node, winner, loser)

@@ -70,12 +70,14 @@ def summarise(store: Store, *, run_id: int | None = None) -> dict[str, Any]:
         "measurements": totals.measurements,
         "interactions": totals.interactions,
         "votes": totals.votes,
+        "interrupted": totals.interrupted,
         "run": {
             "id": run_id,
             "measurements": len(measurements),
             "contexts": sorted({m.node for m in measurements}),
             "interactions": len(interactions),
             "votes": sum(1 for i in interactions if i.winner is not None),
+            "interrupted": sum(1 for i in interactions if i.interrupted),
             "missing": missing_readings(measurements),
         }
         if run_id is not None
@@ -109,6 +111,8 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
             f"this run: {run['measurements']} measurements in {len(contexts)} contexts "
             f"[{shown}], {run['interactions']} interactions, {run['votes']} votes"
         )
+        if run.get("interrupted"):
+            lines.append(_interrupted_line(run["interrupted"], run["interactions"], "this run: "))
         for dim, count in run.get("missing", {}).items():
             lines.append(
                 f"missing: {dim} in {count} of {run['measurements']} measurements "
@@ -118,6 +122,8 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
         f"store: {data['runs']} runs, {data['measurements']} measurements, "
         f"{data['interactions']} interactions, {data['votes']} votes"
     )
+    if data.get("interrupted"):
+        lines.append(_interrupted_line(data["interrupted"], data["interactions"], "store: "))
     if data.get("extended_from"):
         old = data["extended_from"]
         lines.append(
@@ -133,3 +139,10 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
             f"({b['fitness']:.0%} of its {b['votes']} votes; {b['total_votes']} votes in the room)"
         )
     return "\n".join(lines)
+
+
+def _interrupted_line(count: int, interactions: int, where: str) -> str:
+    return (
+        f"{where}{count} of {interactions} interactions had a performance the safety guard "
+        "broke off, shown again from its start before the question"
+    )

@@ -53,7 +53,7 @@ from app.context_map import ContextMap
 log = logging.getLogger(__name__)
 
 #: Version of the schema this code writes; bump it (and add a migration) when tables change.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: ``PRAGMA application_id`` of an affecta store ("AFFC"), so a foreign SQLite file is refused.
 APPLICATION_ID = 0x41464643
 #: Name of the store file inside the state directory.
@@ -117,6 +117,7 @@ CREATE TABLE interactions (
     person       TEXT,
     room         TEXT,
     event_seq    INTEGER REFERENCES map_events(seq),
+    interrupted  INTEGER NOT NULL DEFAULT 0 CHECK (interrupted >= 0),  -- shows broken off
     CHECK ((winner IS NULL) = (event_seq IS NULL))
 );
 CREATE TABLE snapshots (
@@ -133,6 +134,16 @@ CREATE INDEX snapshots_seq ON snapshots(event_seq);
 """
 
 _TABLES = ("meta", "runs", "map_events", "measurements", "interactions", "snapshots")
+
+#: What brings a store of schema N-1 to N (one transaction with the new ``user_version``).
+#: A store is upgraded when it is opened for writing; read-only, an older one is read as is.
+_UPGRADES = {
+    # 2: how many performances of the pair the safety guard broke off (each shown again from
+    # its start), so votes given after a repeated partial show can be told apart. Rows from
+    # before it had no such count: 0, as nothing recorded it.
+    2: "ALTER TABLE interactions ADD COLUMN interrupted INTEGER NOT NULL DEFAULT 0 "
+    "CHECK (interrupted >= 0);",
+}
 
 
 class StoreError(ValueError):
@@ -234,6 +245,9 @@ class Interaction:
     person: str | None
     room: str | None
     event_seq: int | None
+    #: performances of the pair the safety guard broke off before the question (0 in a store
+    #: from before schema 2, which did not record them)
+    interrupted: int = 0
 
     @property
     def loser(self) -> int | None:
@@ -282,6 +296,8 @@ class Totals:
     votes: int
     events: int
     snapshots: int
+    #: interactions in which the safety guard broke off a performance (shown again after)
+    interrupted: int = 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,6 +377,7 @@ class Store:
         self._writer_lock = writer_lock  # a descriptor holding the file's flock, if writing
         self._lock = threading.RLock()
         self._closed = False
+        self._schema_version: int | None = None  # read once: only _upgrade changes it
 
     # ---- opening and closing ---------------------------------------------------------------
 
@@ -431,6 +448,35 @@ class Store:
                     if self._conn.in_transaction:
                         self._conn.execute("ROLLBACK")
                     raise
+            else:
+                self._upgrade()
+
+    def _upgrade(self) -> None:
+        """Bring an older schema up to :data:`SCHEMA_VERSION`, one transaction per step, so a
+        crash leaves the store at one version or the next, never between."""
+        version = self.schema_version
+        while version < SCHEMA_VERSION:
+            version += 1
+            script = f"BEGIN IMMEDIATE;\n{_UPGRADES[version]}\nPRAGMA user_version={version};\n"
+            try:
+                self._conn.executescript(script)
+                self._conn.execute("COMMIT")
+            except BaseException:
+                if self._conn.in_transaction:
+                    self._conn.execute("ROLLBACK")
+                raise
+            self._schema_version = version
+            log.info("%s: store upgraded to schema %d", self._path, version)
+
+    @property
+    def schema_version(self) -> int:
+        """The store's schema (``PRAGMA user_version``); below :data:`SCHEMA_VERSION` only in
+        an older store opened read-only."""
+        if self._schema_version is None:
+            with self._lock, self._errors("cannot read"):
+                row = self._conn.execute("PRAGMA user_version").fetchone()
+            self._schema_version = int(row[0])
+        return self._schema_version
 
     @property
     def closed(self) -> bool:
@@ -632,12 +678,14 @@ class Store:
         person: str | None,
         room: str | None,
         event_seq: int | None,
+        interrupted: int = 0,
     ) -> int:
-        """Record an interaction (``event_seq``: its vote event, None without a vote)."""
+        """Record an interaction (``event_seq``: its vote event, None without a vote;
+        ``interrupted``: how many of its performances the safety guard broke off)."""
         return self._insert(
             "INSERT INTO interactions(run_id, wall, mono, node_row, node_col, shown_first, "
-            "shown_second, winner, source, strategy, person, room, event_seq) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "shown_second, winner, source, strategy, person, room, event_seq, interrupted) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (
                 run_id,
                 float(wall),
@@ -652,6 +700,7 @@ class Store:
                 person,
                 room,
                 event_seq,
+                int(interrupted),
             ),
         )
 
@@ -823,10 +872,11 @@ class Store:
     ) -> list[Interaction]:
         """Interactions in order, optionally only those in ``room`` / at ``node`` / of a run."""
         where, params = _filters(room=room, run_id=run_id, node=node)
+        interrupted = "interrupted" if self.schema_version >= 2 else "0"
         rows = self._query(
             "SELECT id, run_id, wall, mono, node_row, node_col, shown_first, shown_second, "
-            f"winner, source, strategy, person, room, event_seq FROM interactions{where} "
-            "ORDER BY id",
+            f"winner, source, strategy, person, room, event_seq, {interrupted} "
+            f"FROM interactions{where} ORDER BY id",
             params,
         )
         with self._decoding("an interaction"):
@@ -844,6 +894,7 @@ class Store:
                     person=r[11],
                     room=r[12],
                     event_seq=r[13],
+                    interrupted=_integer(r[14]),
                 )
                 for r in rows
             ]
@@ -884,15 +935,21 @@ class Store:
             return [VoteCount(r[0], _integer(r[1]), r[2], r[3], int(r[4] or 0)) for r in rows]
 
     def totals(self) -> Totals:
+        interrupted = (
+            "(SELECT COUNT(*) FROM interactions WHERE interrupted > 0)"
+            if self.schema_version >= 2
+            else "0"
+        )
         row = self._query(
-            """
+            f"""
             SELECT (SELECT COUNT(*) FROM runs),
                    (SELECT COUNT(*) FROM measurements),
                    (SELECT COUNT(*) FROM measurements WHERE learned = 1),
                    (SELECT COUNT(*) FROM interactions),
                    (SELECT COUNT(*) FROM interactions WHERE winner IS NOT NULL),
                    (SELECT COUNT(*) FROM map_events),
-                   (SELECT COUNT(*) FROM snapshots)
+                   (SELECT COUNT(*) FROM snapshots),
+                   {interrupted}
             """
         )[0]
         return Totals(*(int(v) for v in row))

@@ -43,12 +43,26 @@ PERSON = "/affecta/person"  # who is in front of the robot: {"distance_m": ..., 
 PAIR = "/affecta/pair"  # the two behaviours to show, in order: (first, second)
 ANSWER = "/affecta/answer"  # the question's outcome: app.votes.Answer, or None (no vote)
 PERFORMED = "/affecta/performed"  # intensities performed this round, in order
+INTERRUPTED = "/affecta/interrupted"  # performances this round the safety guard broke off
 DONE = "/affecta/done"  # names of the steps done this round (see the module docstring)
 ROUNDS = "/affecta/rounds"  # rounds finished since the tree started
 #: Set while a behaviour runs that deals with bumps itself (time of drive *measures* them).
 BUMPS_HANDLED = "/affecta/bumps_handled"
 
-ALL_KEYS = (SAMPLE, NODE, PERSON, PAIR, ANSWER, PERFORMED, DONE, ROUNDS, BUMPS_HANDLED)
+ALL_KEYS = (
+    SAMPLE,
+    NODE,
+    PERSON,
+    PAIR,
+    ANSWER,
+    PERFORMED,
+    INTERRUPTED,
+    DONE,
+    ROUNDS,
+    BUMPS_HANDLED,
+)
+#: What :func:`reset_round` sets: a behaviour that calls it needs write access to these.
+ROUND_KEYS = (DONE, PERFORMED, ANSWER, INTERRUPTED)
 
 
 @dataclass
@@ -102,6 +116,7 @@ def reset_round(client: Any) -> None:
     client.set(DONE, set(), overwrite=True)
     client.set(PERFORMED, [], overwrite=True)
     client.set(ANSWER, None, overwrite=True)
+    client.set(INTERRUPTED, 0, overwrite=True)
 
 
 def init_blackboard() -> None:
@@ -111,8 +126,19 @@ def init_blackboard() -> None:
         bb.set(key, None)
     bb.set(DONE, set())
     bb.set(PERFORMED, [])
+    bb.set(INTERRUPTED, 0)
     bb.set(ROUNDS, 0)
     bb.set(BUMPS_HANDLED, False)
+
+
+def broken_off(client: Any) -> int:
+    """The round's count of performances the safety guard broke off (0 when the key was never
+    set: a behaviour ticked on its own, outside a tree that set up the blackboard)."""
+    try:
+        value = client.get(INTERRUPTED)
+    except KeyError:
+        return 0
+    return value if isinstance(value, int) else 0
 
 
 def done_steps() -> set[str]:
@@ -184,7 +210,7 @@ class FinishRound(py_trees.behaviour.Behaviour):
 
     def __init__(self, name: str = "Finish round") -> None:
         super().__init__(name=name)
-        self.bb = attach(self, write=(DONE, PERFORMED, ANSWER, ROUNDS))
+        self.bb = attach(self, write=(*ROUND_KEYS, ROUNDS))
 
     def update(self) -> Status:
         self.bb.set(ROUNDS, int(self.bb.get(ROUNDS) or 0) + 1, overwrite=True)
@@ -196,16 +222,19 @@ __all__ = [
     "ANSWER",
     "BUMPS_HANDLED",
     "DONE",
+    "INTERRUPTED",
     "NODE",
     "PAIR",
     "PERFORMED",
     "PERSON",
     "ROUNDS",
+    "ROUND_KEYS",
     "SAMPLE",
     "FinishRound",
     "Services",
     "Step",
     "attach",
+    "broken_off",
     "init_blackboard",
     "reset_round",
     "services_from",

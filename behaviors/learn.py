@@ -3,8 +3,9 @@
 :meth:`app.memory.Memory.record_interaction` is journal-first: the row and the vote event are
 committed before the map's wins and votes change, so a vote counts only once it is durable and
 a restart resumes with it. An interaction without an answer is recorded with no winner and
-leaves the map alone. The ``vote`` and ``map_changed`` events are published after the commit,
-so a page that refetches on them sees the vote.
+leaves the map alone. How many of the round's performances the safety guard broke off (each
+then shown again from its start) goes with it. The ``vote`` and ``map_changed`` events are
+published after the commit, so a page that refetches on them sees the vote.
 
 When the app stops between the vote and this step (SIGTERM, Ctrl-C, ``systemctl stop``),
 :meth:`Learn.shutdown` records the round's accepted vote before the store closes: a person who
@@ -19,7 +20,7 @@ from py_trees.common import Status
 
 from app.votes import Answer
 from app.web.schema import publish_map_changed, publish_vote
-from behaviors.common import ANSWER, NODE, PAIR, PERSON, Step, done_steps
+from behaviors.common import ANSWER, NODE, PAIR, PERSON, Step, broken_off, done_steps
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,7 @@ class Learn(Step):
             strategy=s.strategy.name,
             person=who,
             room=room,
+            interrupted=broken_off(self.bb),
         )
         self.recorded += 1
         if answer is not None:

@@ -10,7 +10,10 @@ Intensity 0 in the built-in table has no movement and no gesture: the face and t
 
 Pre-empted (a bump: the safety guard takes over), :meth:`Performance.stop` stops the wheels,
 the antenna, the voice and resets the face. A forward move the driver refuses (the bumper is
-pressed) ends that move; the guard deals with the bump.
+pressed) ends that move; the guard deals with the bump. Once the guard is done, the behaviour
+is performed again from its beginning (the robot is no longer where the moves started), so the
+person has seen part of it twice: the round counts that under ``INTERRUPTED``, and the store
+records it with the interaction, so an analysis can tell those votes apart.
 """
 
 from __future__ import annotations
@@ -25,7 +28,17 @@ from app.behavior_table import BehaviorSpec, BehaviorTable, Move
 from app.clock import Clock
 from app.hardware.roomba import MotionRefused
 from app.web.schema import publish_speech
-from behaviors.common import ANSWER, NODE, PAIR, PERFORMED, Services, Step, reset_round
+from behaviors.common import (
+    INTERRUPTED,
+    NODE,
+    PAIR,
+    PERFORMED,
+    ROUND_KEYS,
+    Services,
+    Step,
+    broken_off,
+    reset_round,
+)
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +166,7 @@ class Performance:
 class PerformBehaviour(Step):
     """Perform the ``which`` behaviour: "first"/"second" of ``PAIR``, or "best" at ``NODE``."""
 
-    WRITES = (PERFORMED, ANSWER)
+    WRITES = ROUND_KEYS
 
     def __init__(self, which: str, limit_s: float = 30.0, name: str | None = None) -> None:
         if which not in ("first", "second", "best"):
@@ -216,6 +229,10 @@ class PerformBehaviour(Step):
 
     def on_stop(self, new_status: Status) -> None:
         if self._performance is not None:
+            if new_status == Status.INVALID:  # pre-empted mid-show: it will start over
+                count = broken_off(self.bb) + 1
+                self.bb.set(INTERRUPTED, count, overwrite=True)
+                log.info("perform %s: broken off (%d this round)", self.which, count)
             speech = self._performance.spec.speech
             self._performance.stop()
             self._performance = None

@@ -13,7 +13,7 @@ import logging
 
 from py_trees.common import Status
 
-from behaviors.common import ANSWER, DONE, PERFORMED, PERSON, Step, reset_round
+from behaviors.common import PERSON, ROUND_KEYS, Step, reset_round
 
 log = logging.getLogger(__name__)
 
@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 class WaitForPerson(Step):
     """SUCCESS with ``PERSON`` written once a face is near; FAILURE after ``timeout_s``."""
 
-    WRITES = (PERSON, PERFORMED, ANSWER, DONE)
+    WRITES = (PERSON, *ROUND_KEYS)
 
     def __init__(
         self,

@@ -3,12 +3,16 @@
 The paper's one attribute, and a proxy for room size: in a big room the robot drives far before
 it reaches a wall, in a small or crowded one it bumps soon. One sample is the mean of three
 successful runs, as in the paper. A run drives straight ahead in a random direction until the
-bumper is pressed or the front light-bump sensors say an obstacle is close; between runs the
-robot backs off and turns away by a random angle. A run that meets nothing within the time
-limit counts as the limit: a room too big to cross is a very big room, not a failed
-measurement. A run that cannot start (the driver refuses to move forward, e.g. still against
-the wall) is retried after backing off; too many of those, or a cliff or wheel drop, and the
-sample fails (the app marks the attribute missing).
+bumper is pressed or the front light-bump sensors say an obstacle is close; after each run,
+the last included, the robot backs off and turns away by a random angle. (Ending against the
+wall left whatever came next, a performance above all, to drive its first move into it: the
+safety guard broke off the show, and the person watched it again from the start.) A run
+that meets nothing within the time limit counts as the limit: a room too big to cross is a
+very big room, not a failed measurement. A run that cannot start (the driver refuses to move
+forward, e.g. still against the wall) is retried after backing off; too many of those, or a
+cliff or wheel drop, and the sample fails (the app marks the attribute missing). A cliff or
+wheel drop while backing off after the last run ends the sample with its three runs: they
+were measured, and the refusal is the safety guard's to handle.
 
 Registered exactly like an external plugin: an ``affecta_attributes`` hook in this module.
 """
@@ -96,15 +100,22 @@ class TimeOfDrive:
     def poll(self) -> float | None:
         assert self._clock is not None, "poll() before start()"
         now = self._clock.now()
-        if self._phase == "turn":
-            self._turn(now)
-        elif self._phase == "drive":
-            self._drive(now)
-        elif self._phase == "reverse":
-            self._reverse(now)
-        if len(self.times) >= self.runs:
-            self._base.stop()
+        try:
+            if self._phase == "turn":
+                self._turn(now)
+            elif self._phase == "drive":
+                self._drive(now)
+            elif self._phase == "reverse":
+                self._reverse(now)
+        except RunFailed:
+            if len(self.times) < self.runs:
+                raise
+            # leaving the wall after the last run: the sample is complete, and what refused
+            # the move (a cliff, a wheel drop) is the safety guard's to handle
+            log.info("time_of_drive: could not finish backing off after the last run")
             self._phase = "done"
+        if self._phase == "done":
+            self._base.stop()
             return sum(self.times) / len(self.times)
         return None
 
@@ -127,7 +138,10 @@ class TimeOfDrive:
         turned = self._base.angle_deg - self._turn_from
         if abs(turned) >= abs(self._turn_by) or now >= self._turn_until:
             self._base.stop()
-            self._begin_drive(now)
+            if len(self.times) >= self.runs:
+                self._phase = "done"  # backed off and turned away from the last run's wall
+            else:
+                self._begin_drive(now)
             return
         direction = 1 if self._turn_by > 0 else -1
         self._command(lambda: self._base.turn_in_place(direction * self.turn_mm_s))
@@ -177,7 +191,10 @@ class TimeOfDrive:
         if now >= self._reverse_until:
             self._base.stop()
             # turn away from what was met: anything from a quarter to three quarters round
-            angle = self._rng.uniform(90.0, 270.0)
+            # between runs; after the last, about round, to face the open room (the next
+            # sample starts with a random turn of its own, so this biases no reading)
+            last = len(self.times) >= self.runs
+            angle = self._rng.uniform(150.0, 210.0) if last else self._rng.uniform(90.0, 270.0)
             self._begin_turn(angle if angle <= 180 else angle - 360)
             return
         self._command(lambda: self._base.drive_straight(-self.reverse_mm_s))

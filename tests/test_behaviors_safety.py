@@ -8,6 +8,7 @@ import math
 
 import pytest
 
+from app.cli import main
 from app.hardware.sim_roomba import Pose
 from app.testing import open_runtime, quick_config, statuses
 
@@ -25,7 +26,7 @@ def _drive_into_wall(rt, gap=0.02):
     roomba.place(Pose(room.width - roomba.RADIUS_M - gap, room.depth / 2, 0.0))
 
 
-def test_a_bump_while_performing_stops_the_robot_and_the_performance_resumes(tmp_path):
+def test_a_bump_while_performing_stops_the_robot_and_the_performance_resumes(tmp_path, capsys):
     rt = open_runtime(tmp_path, "train", room="6x5")
     try:
 
@@ -68,8 +69,30 @@ def test_a_bump_while_performing_stops_the_robot_and_the_performance_resumes(tmp
         resumed = rt.ticks
         assert statuses(rt)[performer] in ("SUCCESS", "INVALID")
         assert resumed > 0
+        # the person saw part of a show twice before voting: the interaction says so
+        (interaction,) = rt.memory.store.interactions()
+        assert interaction.interrupted == 1
     finally:
         rt.close()
+    assert main(["status", "--state", str(tmp_path)]) == 0
+    assert (
+        "1 of 1 interactions had a performance the safety guard broke off"
+        in capsys.readouterr().out
+    )
+
+
+def test_rounds_in_an_open_room_show_each_behaviour_once(tmp_path):
+    """Time of drive ends its sample against a wall; left there, every show's first forward
+    move bumped, the guard broke it off, and the person watched it again from the start.
+    The measurement now leaves the robot backed off and facing the room."""
+    rt = open_runtime(tmp_path, "train", room="6x5", people=2)
+    try:
+        rt.run(until=lambda r: r.counts.interactions >= 4, seconds=1800, handle_signals=False)
+        interactions = rt.memory.store.interactions()
+    finally:
+        rt.close()
+    assert len(interactions) >= 4
+    assert [i.interrupted for i in interactions] == [0] * len(interactions)
 
 
 def test_a_bump_while_exploring_is_the_measurement_not_a_hazard(tmp_path):

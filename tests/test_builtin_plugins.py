@@ -9,6 +9,7 @@ import statistics
 import numpy as np
 import pytest
 
+from app.behavior_table import load_behavior_table
 from app.hardware.camera import PersonView
 from app.plugins import BUILTIN_SOURCE, load_plugins
 from app.sampling import from_circle
@@ -65,14 +66,45 @@ def test_one_sample_is_the_mean_of_three_runs_with_reversing_and_turning_between
     turning = [w for w in wheels if w[0] == -w[1] != 0]
     forward = [w for w in wheels if w[0] == w[1] > 0]
     assert reversing and turning and forward
-    # the order of phases: turn, drive, then (reverse, turn, drive) twice
+    # the order of phases: turn, drive, then (reverse, turn, drive) twice, and after the last
+    # run it backs off and turns away too, so what comes next does not start at the wall
     phases = []
     for left, right in wheels:
         kind = "F" if left == right > 0 else "R" if left == right < 0 else "T" if left else None
         if kind and (not phases or phases[-1] != kind):
             phases.append(kind)
-    assert "".join(phases).startswith("TFRTFRTF")
+    assert "".join(phases) == "TFRTFRTFRT"
     assert standing == (0, 0)  # left standing when done
+
+
+def test_a_sample_leaves_the_robot_with_room_ahead_for_a_performance():
+    """What follows a measurement in a round is a performance, whose first move drives
+    forward: the robot must not be left facing the wall it measured up to."""
+    table = load_behavior_table()
+    longest_m = (
+        max(m.size for i in range(len(table)) for m in table.scaled_moves(i) if m.kind == "forward")
+        / 1000.0
+    )
+    assert longest_m > 0.1
+    for label in ("2x3", "4x4", "6x5"):
+        clear = 0
+        for seed in range(10):
+            with simulated_robot(label, seed=seed) as robot:
+                measure([TimeOfDrive(seed=seed)], robot=robot)
+                roomba, room = robot.sim.roomba, robot.sim.room
+                pose = roomba.pose
+                assert not roomba.bumps.bump_left and not roomba.bumps.bump_right
+                steps = [k / 100 for k in range(int(longest_m * 100) + 2)]
+                clear += all(
+                    room.is_free(
+                        pose.x + d * math.cos(pose.theta),
+                        pose.y + d * math.sin(pose.theta),
+                        roomba.RADIUS_M,
+                    )
+                    for d in steps
+                )
+        # (a glancing stop beside a corner can still leave the way ahead short)
+        assert clear >= 8, f"{label}: room ahead after {clear} of 10 samples"
 
 
 def test_the_front_light_bumper_ends_a_run_before_the_wall_is_hit():
@@ -108,6 +140,23 @@ def test_a_cliff_fails_the_sample_and_the_robot_keeps_working(caplog):
         (second,) = measure([TimeOfDrive(seed=2)], robot=robot)
     assert second.raw["time_of_drive"] > 0
     assert "plugin plugins.time_of_drive: attribute time_of_drive" in caplog.text
+
+
+def test_a_cliff_while_backing_off_after_the_last_run_keeps_the_three_runs():
+    sampler = TimeOfDrive(seed=2)
+    cliffs = []
+
+    def cliff_once_the_runs_are_in(robot):
+        if len(sampler.times) == 3 and not cliffs:
+            robot.sim.roomba.set_cliff("front_left")
+            cliffs.append(robot.clock.now())
+
+    with simulated_robot("6x5", seed=2) as robot:
+        (sample,) = measure([sampler], robot=robot, on_tick=cliff_once_the_runs_are_in)
+        assert cliffs, "the sampler never reached its last run"
+        assert sample.raw["time_of_drive"] == pytest.approx(statistics.mean(sampler.times))
+        assert not sample.faults
+        assert robot.sim.roomba.wheel_velocities == (0, 0)
 
 
 # ---------------------------------------------------------------- audio level

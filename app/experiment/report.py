@@ -245,7 +245,8 @@ def run_markdown(
         f"| phase two: participants | 6 | {summary['participants']} "
         f"({proto['participants_per_room']} per room) |",
         f"| phase two: interactions | 72 | {summary['interactions']} "
-        f"({summary['votes']} with a vote) |",
+        f"({summary['votes']} with a vote; in {summary.get('interrupted', 0)} a bump broke off "
+        "a show, shown again from its start) |",
         f"| training measurements | 96 | {summary['measurements']} "
         f"({counts.get('explore', 0)} exploring + {counts.get('train', 0)} before interactions) |",
         f"| validation attempts in 4x4 | 3 x 3 measurements | {len(v['attempts'])} x "
@@ -454,6 +455,7 @@ def write_store_report(
             "measurements": totals.measurements,
             "interactions": totals.interactions,
             "votes": totals.votes,
+            "interrupted": totals.interrupted,
             "figures": written,
         }
         if validation_votes is not None:
@@ -484,7 +486,13 @@ def store_markdown(
         "# Affecta-Context: report of a robot's store",
         "",
         f"Store: `{summary['state_dir']}`: {summary['measurements']} measurements, "
-        f"{summary['interactions']} interactions, {summary['votes']} votes.",
+        f"{summary['interactions']} interactions, {summary['votes']} votes"
+        + (
+            f"; in {summary['interrupted']} interactions the safety guard broke off a "
+            "performance, which was then shown again from its start."
+            if summary.get("interrupted")
+            else "."
+        ),
         "",
         "## Best and worst behaviour per room",
         "",

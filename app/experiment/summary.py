@@ -288,6 +288,8 @@ def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
         "measurements": training_measurements,
         "interactions": len(trained),
         "votes": sum(1 for i in trained if i.winner is not None),
+        # interactions in which a bump broke off a show, which was then shown again
+        "interrupted": sum(1 for i in trained if i.interrupted),
         "participants": len(run.participants),
         "counts": {
             "measurements_by_phase": dict(sorted(by_phase.items())),
