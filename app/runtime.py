@@ -296,6 +296,9 @@ class Runtime:
         self._resumed = resumed if resumed is not None else Counts()
         self._stop = threading.Event()
         self._closed = False
+        #: After :meth:`close`: whether the robot was left stopped (False: its link was down
+        #: and neither the driver nor the stop guard could reach it; it may still be driving).
+        self.robot_left_stopped = True
         self._next_due: float | None = None
         self._last_tip: tuple[str, str] | None = None
         self._next_link = 0.0
@@ -728,6 +731,10 @@ class Runtime:
                 step()
             except Exception:
                 log.exception("closing the runtime: %s failed", what)
+                if what == "robot":
+                    self.robot_left_stopped = False
+        if getattr(self.robot.base, "left_stopped", True) is False:
+            self.robot_left_stopped = False
         log.info("runtime closed: %s", self.stats.describe())
 
     def _close_sources(self) -> None:

@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import logging
 import signal
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from app.config import Config, load_config
@@ -84,6 +88,27 @@ def strategy_for_store(store: Store, config: Config) -> Strategy:
 
 
 _warned: set[str] = set()
+
+
+@contextmanager
+def store_failures_said(state: Path) -> Iterator[None]:
+    """Around a running loop: the store failing under it (a full disk, the file gone) is one
+    line naming it and exit 2, not a traceback (under systemd, a restart loop showing one).
+    Every commit before it is in the store: a vote is acknowledged only once committed."""
+    from app.cli import UserError
+    from app.store import StoreError
+
+    try:
+        yield
+    except StoreError as exc:
+        raise UserError(f"{exc}; what was acknowledged before is in the store") from None
+    except OSError as exc:  # the transition log's disk filled up before the store's
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise UserError(
+            f"{state}: the disk is full ({exc.strerror}); "
+            "what was acknowledged before is in the store"
+        ) from None
 
 
 def _warn_once(message: str) -> None:

@@ -12,7 +12,7 @@ import argparse
 import sys
 
 from app.cli import UserError, add_config_option, add_state_option
-from app.commands._common import StartupSignals, config_from_args
+from app.commands._common import StartupSignals, config_from_args, store_failures_said
 from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
 
@@ -76,15 +76,29 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
 
             web = start_web(config, rt, state, fallback_port=False)
         seconds = None if args.minutes is None else args.minutes * 60
-        reason = rt.run(seconds=seconds)
+        with store_failures_said(state):
+            reason = rt.run(seconds=seconds)
     finally:
         signals.stopping()
         if web is not None:
             web.stop()
         rt.close()
+        if not rt.robot_left_stopped:
+            _say_not_stopped(config.robot.port)
     print(
         f"stopped ({reason}): {rt.counts.interactions} interactions, {rt.counts.votes} votes; "
         f"ticks: {rt.stats.describe()}",
         file=sys.stderr,
     )
-    return 0
+    # not 0 when the robot may still drive: under systemd a failed exit is what runs
+    # ExecStopPost's stop-base, which tries the port again; the store holds every vote either way
+    return 0 if rt.robot_left_stopped else 1
+
+
+def _say_not_stopped(port: str) -> None:
+    print(
+        f"affecta: the robot could not be stopped: its link ({port}) was down at the end and "
+        "the stop guard could not reach it either, so it may still be driving: switch it "
+        "off, or run affecta stop-base once the cable is back",
+        file=sys.stderr,
+    )

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import errno
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option, positive_number, seed_value
-from app.commands._common import StartupSignals, config_from_args
+from app.commands._common import StartupSignals, config_from_args, store_failures_said
 from app.config import STRATEGY_NAMES, Config, parse_room
 from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
@@ -161,17 +160,8 @@ def _simulate_loop(
         )
 
     world.add_people(config.sim.people)
-    try:
+    with store_failures_said(state):
         reason = rt.run(seconds=seconds, progress=progress, progress_every_s=60.0, pace=args.pace)
-    except StoreError as exc:  # a full disk, the file gone: said, not a traceback
-        raise UserError(f"{exc}; what was acknowledged before is in the store") from None
-    except OSError as exc:  # the transition log's disk filled up before the store's
-        if exc.errno != errno.ENOSPC:
-            raise
-        raise UserError(
-            f"{state}: the disk is full ({exc.strerror}); "
-            "what was acknowledged before is in the store"
-        ) from None
     wall = time.perf_counter() - start_wall
     simulated = rt.now - start
     table = rt.services.table

@@ -482,6 +482,10 @@ class Roomba:
         #: open, when asked for and the port is one another process can open.
         self.stop_guard = stop_guard and not url.startswith(_IN_PROCESS_URLS)
         self._guard: StopGuard | None = None
+        #: After :meth:`close`: whether the robot is known stopped (the driver's stop written,
+        #: or the guard's); False when the link was down and the guard could not reach it
+        #: either, so it may still be driving. True before the driver was ever closed.
+        self.left_stopped = True
         self._parser: oi.StreamParser | oi.QueryParser = (
             oi.StreamParser(packets) if sensing == "stream" else oi.QueryParser(packets)
         )
@@ -595,7 +599,14 @@ class Roomba:
             self._link_state = "closed"
         guard, self._guard = self._guard, None
         if guard is not None:  # stopped above; else (the link was down) the guard sends its stop
-            guard.release(stopped=stopped)
+            stopped = guard.release(stopped=stopped)
+        self.left_stopped = stopped
+        if not stopped:
+            log.error(
+                "base: the robot on %s could not be stopped on close (the link is down): it "
+                "may still be driving",
+                self.url,
+            )
 
     def __enter__(self) -> Roomba:
         return self.open()

@@ -64,6 +64,7 @@ except OSError:  # the app died before it read this: send the stop anyway (one i
 word = sys.stdin.buffer.read()
 if word == b"bye":
     sys.exit(0)
+why = "the app could not stop the robot itself" if word == b"stop" else "the app died"
 for attempt in (1, 2):
     try:
         if attempt == 2:
@@ -79,11 +80,11 @@ for attempt in (1, 2):
             pass
 else:
     print(
-        f"affecta stop guard: the app died; the robot on {url} could not be stopped: {problem}",
+        f"affecta stop guard: {why}; the robot on {url} could not be stopped: {problem}",
         file=sys.stderr,
     )
     sys.exit(1)
-print(f"affecta stop guard: the app died; stop sent to the robot on {url}", file=sys.stderr)
+print(f"affecta stop guard: {why}; stop sent to the robot on {url}", file=sys.stderr)
 """
 
 #: Seconds to wait for the guard process to say it is armed (a Pi starts Python in ~0.2 s).
@@ -166,28 +167,30 @@ class StopGuard:
         log.warning("%s", self.problem)
         return False
 
-    def release(self, *, stopped: bool = True, timeout_s: float = 2.0) -> None:
+    def release(self, *, stopped: bool = True, timeout_s: float = 2.0) -> bool:
         """Disarm. ``stopped``: the caller has stopped the robot itself, and the guard exits
         without a byte to it; else (the driver's own stop could not be written) the guard
-        sends its stop now, on a port of its own. Idempotent."""
+        sends its stop now, on a port of its own. Whether the robot is known stopped: the
+        caller's word, or the guard's stop written (False when it could not be, or no guard
+        was armed to send it). Idempotent."""
         process, self.process = self.process, None
         _ARMED.discard(self)
         if process is None:
-            return
+            return stopped
         assert process.stdin is not None
         try:
-            if stopped:
-                process.stdin.write(b"bye")
+            process.stdin.write(b"bye" if stopped else b"stop")
             process.stdin.close()
         except OSError:  # it is gone already
             pass
         try:
-            process.wait(timeout=timeout_s)
+            code = process.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             process.kill()
-            process.wait()
+            code = process.wait()
         if process.stdout is not None:
             process.stdout.close()
+        return stopped or code == 0
 
 
 def _readline_within(process: subprocess.Popen[bytes], timeout_s: float) -> bytes:
