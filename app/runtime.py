@@ -219,6 +219,20 @@ def open_log_for_append(path: Path) -> IO[str]:
     return path.open("a", encoding="utf-8")
 
 
+def _open_transition_log(path: Path) -> IO[str]:
+    """The state dir's transition log, opened to append; a file that cannot be (a directory
+    in its place, no permission) is a StoreError naming it, like the store beside it."""
+    from app.store import StoreError
+
+    try:
+        return open_log_for_append(path)
+    except OSError as exc:
+        raise StoreError(
+            f"{path}: cannot open the transition log ({exc.strerror or exc}); move it aside, "
+            "or set [runtime] transitions = false"
+        ) from None
+
+
 class _TransitionRecorder:
     """Compares every node's status after a tick with the last one and logs the changes.
 
@@ -275,6 +289,7 @@ class Runtime:
         sources: Sequence[Any] = (),
         state_dir: Path | None = None,
         resumed: Counts | None = None,
+        transitions: IO[str] | None = None,
     ) -> None:
         from behaviors.common import init_blackboard
 
@@ -309,10 +324,9 @@ class Runtime:
         init_blackboard()
         self.tree = py_trees.trees.BehaviourTree(root)
         self.tree.setup(services=services)
-        out = None
-        if state_dir is not None and config.runtime.transitions:
-            out = open_log_for_append(Path(state_dir) / TRANSITIONS_FILE)
-        self._recorder = _TransitionRecorder(root, out, getattr(self.memory, "run_id", None))
+        self._recorder = _TransitionRecorder(
+            root, transitions, getattr(self.memory, "run_id", None)
+        )
         from behaviors.identify import IdentifyContext
         from behaviors.learn import Learn
 
@@ -417,6 +431,10 @@ class Runtime:
             record = {**config_to_dict(config), "measured": measured_record(attributes, previous)}
             totals = store.totals()
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
+            transitions = None
+            if config.runtime.transitions:  # (before the run is recorded: a refusal records none)
+                transitions = _open_transition_log(state / TRANSITIONS_FILE)
+                closers.append(transitions.close)
             memory = Memory.open(
                 store,
                 new_map_factory=factory,
@@ -462,6 +480,7 @@ class Runtime:
                 sources=sources,
                 state_dir=state,
                 resumed=resumed,
+                transitions=transitions,
             )
             systemd.ready()  # everything that can fail at start has been opened
             systemd.status(f"{mode}: {resumed.votes} votes so far, store {store.path}")

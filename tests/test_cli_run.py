@@ -136,3 +136,24 @@ def test_a_disk_that_fills_while_the_robot_runs_is_one_line_and_keeps_what_was_c
     assert "Traceback" not in err
     with Store.open(store_path(state), create=False, readonly=True) as store:
         assert store.totals().measurements > 0  # what was committed is there
+
+
+def test_a_transition_log_that_cannot_be_opened_is_one_line_and_records_no_run(tmp_path, capsys):
+    from app.cli import main
+    from app.store import Store, store_path
+
+    state = tmp_path / "state"
+    argv = ["simulate", "--state", str(state), "--minutes", "1", "--no-web", "--quiet"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    log = state / "transitions.jsonl"
+    log.unlink()
+    log.mkdir()  # something else in its place
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        runs = store.totals().runs
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "transitions.jsonl: cannot open the transition log" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        assert store.totals().runs == runs  # the refused start left no empty run behind
