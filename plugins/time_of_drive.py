@@ -86,6 +86,7 @@ class TimeOfDrive:
         self._phase = "idle"
         self.times: list[float] = []
         self._attempts = 0
+        self._drove = False
 
     # ---- the sampler protocol ----------------------------------------------------------
 
@@ -154,6 +155,7 @@ class TimeOfDrive:
             )
         self._phase = "drive"
         self._drive_from = now
+        self._drove = False  # no forward command sent yet in this run
 
     def _obstacle(self) -> str | None:
         state = self._base.state
@@ -173,15 +175,20 @@ class TimeOfDrive:
             self._base.stop()
             if why is None:
                 elapsed = self.time_limit_s
-            if why is not None and elapsed < 0.05:
-                log.debug("time_of_drive: blocked at the start of a run; backing off")
+            if why is not None and not self._drove:
+                # met before a wheel turned (the turn ended facing something close): no
+                # drive to time, so no run; it was counted as one tick's drive before
+                log.debug("time_of_drive: blocked at the start of a run (%s); backing off", why)
             else:
                 self.times.append(elapsed)
                 log.debug("time_of_drive: run %d: %.2fs (%s)", len(self.times), elapsed, why)
             self._begin_reverse(now)
             return
-        if self._command(lambda: self._base.drive_straight(self.speed_mm_s)) == "bump":
+        refused = self._command(lambda: self._base.drive_straight(self.speed_mm_s))
+        if refused == "bump":
             self._begin_reverse(now)  # refused: still against something; back off and retry
+        elif refused is None:
+            self._drove = True
 
     def _begin_reverse(self, now: float) -> None:
         self._phase = "reverse"

@@ -77,6 +77,29 @@ def test_one_sample_is_the_mean_of_three_runs_with_reversing_and_turning_between
     assert standing == (0, 0)  # left standing when done
 
 
+def test_a_run_that_meets_something_before_a_wheel_turns_is_retried_not_timed():
+    """After a turn that ends facing something close, the first look of the run sees it
+    before any forward command: that is a blocked start, to back off from and retry, not a
+    run of one tick (which made 0.1 s readings, about a tenth of all runs in a room)."""
+    tick_s = 0.1  # the app's [runtime] tick_s
+    runs: list[float] = []
+    for label in ("2x3", "6x5"):
+        for seed in range(4):
+            sampler = TimeOfDrive(seed=seed)
+            with simulated_robot(label, seed=seed) as robot:
+                measure(
+                    [sampler],
+                    robot=robot,
+                    samples=8,
+                    tick_s=tick_s,
+                    between=lambda r, i, s=sampler: runs.extend(s.times if i else ()),
+                )
+            runs.extend(sampler.times)
+    assert len(runs) == 2 * 4 * 8 * 3
+    # a timed run drove for at least one tick: sent forward on one, met something on the next
+    assert min(runs) >= 2 * tick_s - 1e-9, sorted(runs)[:5]
+
+
 def test_a_sample_leaves_the_robot_with_room_ahead_for_a_performance():
     """What follows a measurement in a round is a performance, whose first move drives
     forward: the robot must not be left facing the wall it measured up to."""
