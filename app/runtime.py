@@ -469,7 +469,7 @@ class Runtime:
                 attributes=attributes,
                 rng=rng,
                 room=room_of,
-                participant=(lambda: None) if world is None else world.participant,
+                participant=_participant_in_run(world, memory),
             )
             runtime = cls(
                 config=config,
@@ -765,6 +765,21 @@ class Runtime:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _participant_in_run(world: Any, memory: Any) -> Callable[[], str | None]:
+    """Who is in front of the robot, as the store records it: a simulated person's label is
+    numbered per world, and every run (every room of an experiment) has a world of its own,
+    so the run goes into it ("sim-person-2@run3"); else one label would name several people.
+    Nobody is known on the robot (None)."""
+    if world is None:
+        return lambda: None
+
+    def participant() -> str | None:
+        who = world.participant()
+        return None if who is None else f"{who}@run{memory.run_id}"
+
+    return participant
 
 
 def _nothing() -> None:

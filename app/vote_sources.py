@@ -58,7 +58,9 @@ class SimPersonVoter:
     ``audience_since``): they did not see both behaviours.
     """
 
-    name = "sim-person"
+    #: The interaction's ``source``, as "terminal", "buttons" and "web" name theirs; who the
+    #: person was is the interaction's ``person`` (:meth:`app.sim.world.SimWorld.participant`).
+    name = "sim"
 
     def __init__(
         self,
@@ -108,7 +110,7 @@ class SimPersonVoter:
             self.unanswered += 1
             return
         choice = "first" if winner == question.first else "second"
-        if _submit(self.votebox, question, choice, f"sim-person-{person.person_id}", now):
+        if _submit(self.votebox, question, choice, self.name, now):
             self.answered += 1
 
     def close(self) -> None:

@@ -77,6 +77,11 @@ def test_each_participant_takes_part_in_their_share_of_interactions(reduced_run,
     for p in people:
         mine = [i for i in store.interactions(run_id=p.run_id) if p.arrives <= i.mono <= p.leaves]
         assert len(mine) == REDUCED.interactions_per_participant
+    # the store names each participant apart from every other: a per-person analysis of the
+    # store alone (the rooms' first people were both "sim-person-1") finds each one's votes
+    by_label = Counter(i.person for i in store.interactions() if i.room in ("6x5", "2x3"))
+    assert len(by_label) == len(people)
+    assert set(by_label.values()) == {REDUCED.interactions_per_participant}
 
 
 def test_validation_locates_on_the_trained_map_and_asks_90_observers(reduced_run, store):

@@ -48,7 +48,7 @@ def test_train_runs_the_phases_in_order_and_the_vote_reaches_store_and_map(tmp_p
     with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
         (interaction,) = store.interactions()
         assert interaction.winner in interaction.shown
-        assert interaction.source.startswith("sim-person-")
+        assert interaction.source == "sim" and interaction.person == "sim-person-1@run1"
         assert interaction.room == "2x3"
         assert store.totals().votes == 1
     assert votes_at_node > 0  # the vote changed the map's statistics at its node
@@ -302,11 +302,11 @@ def test_only_the_person_who_watched_both_behaviours_votes_and_is_recorded(tmp_p
         (interaction,) = rt.memory.store.interactions()
     finally:
         rt.close()
-    assert interaction.person == "sim-person-1"
+    assert interaction.person == "sim-person-1@run1"
     if newcomer:
         assert interaction.winner is None and interaction.source == "none"
     else:
-        assert interaction.winner in interaction.shown and interaction.source == "sim-person-1"
+        assert interaction.winner in interaction.shown and interaction.source == "sim"
 
 
 STUCK_PLUGIN = """

@@ -33,7 +33,7 @@ def test_a_present_person_is_seen_by_the_real_detector_and_answers_after_their_d
         robot.clock.advance(person.answer_delay_s)
         world.step(robot.clock.now())
         answer = box.answer_for(q.id)
-        assert answer is not None and answer.source == f"sim-person-{person.person_id}"
+        assert answer is not None and answer.source == "sim"
     finally:
         robot.close()
 

@@ -133,7 +133,8 @@ class SimWorld:
         return self.schedule.present_at(now)
 
     def participant(self) -> str | None:
-        """Who sits in front of the robot now, as the store records it ("sim-person-3")."""
+        """Who sits in front of the robot now ("sim-person-3": the third person of this world;
+        the store records it with the run, see :class:`app.runtime.Runtime`)."""
         if self.robot is None:
             return None
         person = self.schedule.present_at(self.robot.clock.now())
