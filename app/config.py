@@ -142,7 +142,8 @@ class PaperStrategyConfig:
     explore_start: float = field(default=0.8, metadata=_opt(_probability))
     #: The share it decays towards.
     explore_end: float = field(default=0.2, metadata=_opt(_probability))
-    #: Votes at a node over which the share moves half way from start to end.
+    #: Duels at a node (its votes / 2: a duel adds a vote to each of two behaviours) over
+    #: which the share moves half way from start to end.
     half_life_votes: float = field(default=12.0, metadata=_opt(_positive))
     #: Who the current best is verified against: a random other, or the runner-up.
     verify_partner: str = field(default="random", metadata=_opt(choices=("random", "runner_up")))

@@ -18,8 +18,10 @@ representation" and "Behaviors in a context"):
   We round because the paper speaks of the rate halving "with each distance step" in "the
   euclidean distance around it": steps are whole, distances are Euclidean. (No exact half
   distance exists on a grid, since ``sqrt(k)`` is never ``n + 0.5``, so rounding is unambiguous.)
-  ``radius=R`` leaves nodes more than ``R`` steps away alone; ``None`` updates the whole grid,
-  as the paper does.
+  ``radius=R`` leaves nodes more than ``R`` steps away alone; ``None`` updates the whole grid.
+  That is our reading: the paper says only that "the nearest contexts in the euclidean
+  distance around it are also updated" with the rate halving per step, and gives no radius;
+  with halving, a node five steps away moves by 1/32 of the winner's step.
 * **Votes** spread with the same neighbourhood: for every node ``n`` with
   ``h = 0.5**steps(n, node)`` (and the same radius cut) ``wins[n, winner] += h``,
   ``votes[n, winner] += h`` and ``votes[n, loser] += h``. A vote therefore adds to the voted

@@ -279,11 +279,11 @@ class PaperStrategy(_PosteriorProbBest):
       behaviours; ``half_life_votes`` is counted in these duels). "Over time" is read per
       context, not per robot lifetime, so that a new room is explored more eagerly than a
       familiar one. It is not explored as eagerly as the first room was: the map spreads
-      every vote over the grid with weight ``0.5 ** steps`` (no radius by default, as the
-      paper), so a new room's node already holds a share of the earlier room's duels (seed 1
-      of the experiment: 6.4 weighted duels at the small room's first node, an explore share
-      of 0.61 rather than 0.8). A ``[map] radius`` keeps far rooms apart. The end value and
-      half-life are ours; the paper gives neither.
+      every vote over the grid with weight ``0.5 ** steps`` (no radius by default; the paper
+      gives none), so a new room's node already holds a share of the earlier room's duels
+      (in the experiment, several weighted duels at the small room's first node, an explore
+      share of about 0.6 rather than 0.8). A ``[map] radius`` keeps far rooms apart. The end
+      value and half-life are ours; the paper gives neither.
     * **Explore** shows two uniformly random different behaviours (the paper says "a random
       behavior"; a duel needs two).
     * **Verify** shows the current empirical best against a partner: a uniformly random other

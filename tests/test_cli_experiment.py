@@ -107,3 +107,33 @@ def test_a_report_name_taken_by_a_directory_is_refused_before_the_run(repeats, t
     assert "report.md: exists and is not a file" in err and "Traceback" not in err
     assert not (out / "state").exists()  # nothing ran, so a second try is not refused
     assert not (out / "runs").exists() or not any((out / "runs").iterdir())
+
+
+def test_a_quick_report_says_it_is_the_reduced_protocol(quick_out):
+    text = (quick_out / "report.md").read_text()
+    assert "REDUCED protocol: --quick" in text.splitlines()[0]
+    assert "This is the reduced protocol" in text
+
+
+def test_the_report_says_what_the_simulated_people_were_made_to_prefer(quick_out):
+    from app.sim.people import PreferenceModel
+    from app.sim.room import room_from_label
+    from app.stats import binomial_test
+
+    s = json.loads((quick_out / "summary.json").read_text())
+    model = PreferenceModel()
+    planted = s["people_model"]
+    for room, entry in planted["rooms"].items():
+        area = room_from_label(room).area
+        assert entry["true_best"] == model.true_best(area)
+        assert entry["expected_fitness"] == pytest.approx(list(model.expected_fitness(area)))
+    n = s["validation"]["observers"]
+    k = planted["significant_from"]
+    assert binomial_test(k, n) < 0.05 <= binomial_test(k - 1, n)
+    chances = [p["p_significant"] for p in planted["validation_picks"]]
+    preferring = [p["preferring"] for p in planted["validation_picks"]]
+    # the more observers are expected to prefer a pick, the likelier a significant count
+    assert sorted(range(4), key=chances.__getitem__) == sorted(range(4), key=preferring.__getitem__)
+    text = (quick_out / "report.md").read_text()
+    assert "## What the simulated people were made to prefer" in text
+    assert "tuned so that the paper's rooms come out as the paper found them" in text

@@ -15,6 +15,7 @@ from the same dictionaries that go to ``summary.json``, so the two never disagre
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from collections.abc import Callable, Mapping, Sequence
@@ -24,7 +25,7 @@ from typing import Any
 from app.context_map import ContextMap
 from app.experiment import figures
 from app.experiment.outdir import output_dir, staged_report
-from app.experiment.protocol import ProtocolRun
+from app.experiment.protocol import Protocol, ProtocolRun
 from app.experiment.repeats import FINDINGS, MEANS, MORE_FINDINGS
 from app.experiment.summary import (
     PAPER,
@@ -212,6 +213,40 @@ def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
     return summary
 
 
+def _planted_section(model: Mapping[str, Any] | None) -> list[str]:
+    """What the simulated people were made to prefer (``people_model`` in summary.json)."""
+    if not model:
+        return []
+    lines = [
+        "## What the simulated people were made to prefer",
+        "",
+        "The simulated people's preference model (app/sim/people.py) is tuned so that the "
+        "paper's rooms come out as the paper found them. So the training findings ask whether "
+        "the robot's votes recover an answer planted to match the paper, and the validation "
+        "finding mostly tells which behaviour was picked. Expected fitness of each behaviour "
+        "against a uniformly random other:",
+        "",
+        "| room | " + " | ".join(f"behaviour {b}" for b in range(4)) + " | true best |",
+        "|---|" + "---:|" * 4 + "---:|",
+    ]
+    for room, entry in model["rooms"].items():
+        cells = " | ".join(_pct(f) for f in entry["expected_fitness"])
+        lines.append(f"| {room} | {cells} | {entry['true_best']} |")
+    picks = "; ".join(
+        f"pick {p['pick']}: {_pct(p['preferring'])} preferring, "
+        f"P(significant) = {p['p_significant']:.2f}"
+        for p in model["validation_picks"]
+    )
+    lines += [
+        "",
+        f"Validation: significant from {model['significant_from']} observers preferring the "
+        f"pick. Per possible pick, the share of observers expected to prefer it and the chance "
+        f"of a significant count: {picks}.",
+        "",
+    ]
+    return lines
+
+
 def run_markdown(
     summary: Mapping[str, Any],
     stats: Sequence[RoomStats],
@@ -225,12 +260,19 @@ def run_markdown(
     pv = PAPER["validation"]
     proto = summary["protocol"]
     counts = summary["counts"]["measurements_by_phase"]
+    reduced = proto != dataclasses.asdict(Protocol())
     lines = [
         f"# Affecta-Context: the paper's experiment, simulated (seed {summary['seed']}, "
-        f"strategy `{summary['strategy']}`)",
+        f"strategy `{summary['strategy']}`" + (", REDUCED protocol: --quick)" if reduced else ")"),
         "",
         "The paper's protocol run on the simulated robot with the real behaviour tree, plugins "
-        "and learning code (see docs/experiment.md for how each step was read).",
+        "and learning code (see docs/experiment.md for how each step was read)."
+        + (
+            " **This is the reduced protocol** (`--quick`, the counts below): a check that "
+            "every step runs, with too few votes for its findings to mean anything."
+            if reduced
+            else ""
+        ),
         "",
         "## Protocol",
         "",
@@ -300,6 +342,7 @@ def run_markdown(
         f"regret of the validation pick: {v['simple_regret']:.4f} (definitions in "
         f"docs/experiment.md).",
         "",
+        *_planted_section(summary.get("people_model")),
         "## Votes per room",
         "",
         *_room_table(stats, labels),

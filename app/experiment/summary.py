@@ -37,7 +37,7 @@ from app.experiment.protocol import ALPHA, ProtocolRun
 from app.run_summary import best_per_room
 from app.sim.people import PreferenceModel
 from app.sim.room import room_from_label
-from app.stats import vote_distribution_test, wilson_interval
+from app.stats import binomial_test, vote_distribution_test, wilson_interval
 from app.store import Interaction, Store
 
 #: The paper's reported numbers (Results), for the report's comparison.
@@ -198,6 +198,37 @@ def true_best(model: PreferenceModel, room: str) -> int:
     return model.true_best(room_from_label(room).area)
 
 
+def planted(model: PreferenceModel, protocol: Any) -> dict[str, Any]:
+    """What the simulated people were made to prefer, for a reader to weigh the findings by.
+
+    Per room, the fitness each behaviour would get shown against a uniformly random other
+    (:meth:`PreferenceModel.expected_fitness`) and the true best. The model's defaults are
+    tuned to the paper's percentages, so "best in 6x5 is 2" asks whether 36 votes recover a
+    planted answer. For validation, per possible pick: the share of observers expected to
+    prefer it (each compares it with a uniformly chosen other) and the chance that the
+    observers' count is significant, P(Binomial(observers, share) >= the smallest count with
+    p < ALPHA): the validation finding mostly tells which behaviour was picked.
+    """
+    rooms = {}
+    for room in (protocol.large_room, protocol.small_room, protocol.validation_room):
+        area = room_from_label(room).area
+        rooms[room] = {
+            "expected_fitness": [float(f) for f in model.expected_fitness(area)],
+            "true_best": model.true_best(area),
+        }
+    n = protocol.observers
+    needed = next(k for k in range(n + 2) if k > n or binomial_test(k, n) < ALPHA)
+    w = model.win_matrix(room_from_label(protocol.validation_room).area)
+    picks = []
+    for pick in range(model.n_behaviors):
+        share = float(np.mean([w[pick, j] for j in range(model.n_behaviors) if j != pick]))
+        chance = (
+            0.0 if needed > n else binomial_test(needed, n, share)  # P(X >= needed | share)
+        )
+        picks.append({"pick": pick, "preferring": share, "p_significant": chance})
+    return {"rooms": rooms, "significant_from": needed, "validation_picks": picks}
+
+
 def finite_or_none(x: float | None) -> float | None:
     """JSON has no NaN: a missing or non-finite number is null."""
     return None if x is None or not math.isfinite(x) else float(x)
@@ -296,6 +327,7 @@ def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
             "validation_measurements": by_phase["validate"],
         },
         "regret": interaction_regret(trained, model),
+        "people_model": planted(model, p),
         "room_difference": rooms,
         "findings": findings,
         "protocol": dataclasses.asdict(p),
