@@ -43,13 +43,14 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
 
 
 def add_state_option(parser: argparse.ArgumentParser, required: bool = False) -> None:
-    """The ``--state DIR`` option (else ``$AFFECTA_STATE_DIR``, else the user state dir)."""
+    """The ``--state DIR`` option (else ``$AFFECTA_STATE_DIR``, else the config's, else the
+    user state dir: :func:`app.store.resolve_state_dir`)."""
     parser.add_argument(
         "--state",
         metavar="DIR",
         required=required,
-        help="state directory holding the robot's store "
-        "(default: $AFFECTA_STATE_DIR, else the platform's user state directory)",
+        help="state directory holding the robot's store (default: $AFFECTA_STATE_DIR, else "
+        "the config's [store] state_dir, else the platform's user state directory)",
     )
 
 
@@ -115,6 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    for action in parser._actions:  # (argparse keeps its subparsers here, and only here)
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
+
+
 def configure_logging(verbosity: int) -> None:
     level = logging.WARNING - 10 * min(verbosity, 2)
     logging.basicConfig(
@@ -129,7 +137,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return stop_base(argv[1:])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said with the command's own usage (argparse would show the top level's)
+        commands = _subcommands(parser)
+        named = commands.get(getattr(args, "command", None) or "", parser)
+        named.error(f"unrecognized arguments: {' '.join(extra)}")
     configure_logging(args.verbose)
     handler: Handler | None = getattr(args, "handler", None)
     if handler is None:

@@ -174,6 +174,11 @@ def resolve_state_dir(
 
         chosen, origin = platformdirs.user_state_dir("affecta"), "the user state directory"
     path = Path(chosen).expanduser()
+    if path.exists() and not path.is_dir():
+        hint = " (give the directory that holds it)" if path.name == DB_NAME else ""
+        raise StoreError(
+            f"{path}: not a directory (from {origin}); a state directory holds {DB_NAME}{hint}"
+        )
     if not create:
         return path
     try:

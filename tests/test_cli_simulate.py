@@ -69,3 +69,27 @@ def test_a_damaged_older_row_fails_the_summary_in_one_line_and_keeps_the_new_run
         (runs,) = db.execute("SELECT COUNT(*) FROM runs").fetchone()
         (mine,) = db.execute("SELECT COUNT(*) FROM measurements WHERE run_id = 2").fetchone()
     assert runs == 2 and mine > 0  # the second run and its measurements are in the store
+
+
+@pytest.mark.parametrize("where", ["a file", "the store file"])
+def test_a_state_dir_that_is_a_file_is_said_to_be_one(tmp_path, capsys, where):
+    state = tmp_path / "state"
+    assert main(["simulate", "--state", str(state), "--minutes", "1", "--no-web", "--quiet"]) == 0
+    capsys.readouterr()
+    target = tmp_path / "notes.txt" if where == "a file" else state / "affecta.db"
+    if where == "a file":
+        target.write_text("not a state dir\n")
+    for command in (["status"], ["map", "show"], ["simulate", "--no-web", "--quiet"]):
+        assert main([*command, "--state", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert f"{target}: not a directory (from --state)" in err, err
+        assert ("give the directory that holds it" in err) == (where == "the store file")
+
+
+def test_a_mistyped_option_shows_the_commands_own_usage(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["simulate", "--minuts", "5"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: affecta simulate ")
+    assert err.strip().endswith("affecta: error: unrecognized arguments: --minuts 5")

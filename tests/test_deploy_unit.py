@@ -123,6 +123,17 @@ def test_config_example_is_a_real_robot_on_the_lan_with_a_token():
     assert config.web.token_required
 
 
+def test_config_example_drives_every_behaviour_at_its_own_speed():
+    """A speed limit below the table's fastest behaviour caps it, and two intensities drive
+    alike; the shipped robot config must not (doctor warns about it)."""
+    from app.behavior_table import configured_behavior_table
+
+    config = load_config(EXAMPLE)
+    table = configured_behavior_table(config)
+    assert table.capped_by(config.robot.speed_limit_mm_s) == []
+    assert config.robot.speed_limit_mm_s < 500  # and still below the OI's top speed
+
+
 def test_config_example_commented_settings_are_valid_when_uncommented(tmp_path):
     """Every `# key = value` line in the example is a setting a user may switch on."""
     lines = EXAMPLE.read_text().splitlines()

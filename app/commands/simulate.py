@@ -38,7 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--people", type=int, help="people who come, one after another (default: 3)")
     p.add_argument("--seed", type=seed_value, help="seed everything (room, people, map, choices)")
-    p.add_argument("--strategy", choices=sorted(STRATEGY_NAMES), help="learning strategy")
+    p.add_argument(
+        "--strategy",
+        choices=sorted(STRATEGY_NAMES),
+        help="learning strategy (default: the config's [learning] strategy, thompson unless set)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     p.add_argument(
         "--web",
