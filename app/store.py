@@ -49,6 +49,7 @@ import numpy as np
 
 from app import __version__
 from app.context_map import ContextMap
+from app.wal import check_wal
 
 log = logging.getLogger(__name__)
 
@@ -401,6 +402,9 @@ class Store:
         if path.is_dir():
             raise StoreError(f"{path}: is a directory, not a store file")
         _refuse_orphaned_journal(path)
+        damage = check_wal(path)  # (before SQLite reads the log, and drops what follows it)
+        if damage is not None:
+            raise StoreError(damage.describe())
         writer_lock = None
         if not readonly and (create or path.exists()):
             writer_lock = _lock_for_writing(path)
