@@ -41,17 +41,26 @@ class WalDamage:
     """Where the log breaks, and what SQLite would drop after it."""
 
     path: Path
-    frame: int  # 1-based index of the first frame that fails its check
-    frames: int  # frames of the current generation in the file
+    frame: int  # 1-based index of the first frame that fails its check; 0: the header
+    frames: int  # frames of the current generation in the file (with a bad header: all)
     commits_after: int  # commit frames of the current generation after the break
 
     def describe(self) -> str:
+        if self.frame == 0:
+            where = (
+                f"the write-ahead log's header is damaged, so SQLite would ignore all "
+                f"{self.frames} frames in it (every commit since the last checkpoint)"
+            )
+        else:
+            where = (
+                f"the write-ahead log is damaged at frame {self.frame} of {self.frames}, and "
+                f"{self.commits_after} commits after it would be lost: SQLite reads the log "
+                "only up to the damage"
+            )
+        db = self.path.with_name(self.path.name.removesuffix("-wal"))
         return (
-            f"{self.path}: the write-ahead log is damaged at frame {self.frame} of {self.frames}, "
-            f"and {self.commits_after} commits after it would be lost: SQLite reads the log only "
-            "up to the damage. Nothing was changed. Keep a copy of the state directory; to go "
-            "on with what is before the damage, run: sqlite3 "
-            f"{self.path.with_name(self.path.name.removesuffix('-wal'))} "
+            f"{self.path}: {where}. Nothing was changed. Keep a copy of the state directory; "
+            f"to go on with what SQLite can read, run: sqlite3 {db} "
             "'PRAGMA wal_checkpoint(TRUNCATE)'"
         )
 
@@ -92,13 +101,13 @@ def _damage(wal: Path, data: bytes) -> WalDamage | None:
     frames_in_file = (len(data) - _HEADER) // frame_size if page_size else 0
     if magic not in (_MAGIC_LE, _MAGIC_BE) or not _valid_page_size(page_size):
         # SQLite ignores the whole log; nothing in it can be read, so all of it is lost
-        return WalDamage(wal, 1, frames_in_file, frames_in_file) if frames_in_file > 1 else None
+        return WalDamage(wal, 0, frames_in_file, frames_in_file) if frames_in_file > 1 else None
     order = "<" if magic == _MAGIC_LE else ">"
     words = np.dtype(f"{order}u4")
     salts = data[16:24]
     s = _checksum(np.frombuffer(data, words, count=6), np.zeros(2, np.uint64))
     if (int(s[0]), int(s[1])) != _stored(data, 24):
-        return WalDamage(wal, 1, frames_in_file, frames_in_file) if frames_in_file > 1 else None
+        return WalDamage(wal, 0, frames_in_file, frames_in_file) if frames_in_file > 1 else None
     broken: int | None = None
     frames = commits_after = 0
     for i in range(frames_in_file):

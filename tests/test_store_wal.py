@@ -68,6 +68,16 @@ def test_bytes_flipped_in_the_log_refuse_the_store_and_change_nothing(killed_sta
         Store.open(store_path(killed_state), create=False, readonly=True)
 
 
+def test_a_damaged_log_header_refuses_the_store(killed_state, capsys):
+    wal = killed_state / "affecta.db-wal"
+    data = bytearray(wal.read_bytes())
+    data[17] ^= 0x01  # a salt bit: the header no longer matches its checksum
+    wal.write_bytes(bytes(data))
+    assert main(["status", "--state", str(killed_state)]) == 2
+    err = capsys.readouterr().err
+    assert "the write-ahead log's header is damaged, so SQLite would ignore all" in err, err
+
+
 def test_a_torn_last_frame_is_a_crash_and_still_opens(killed_state):
     votes = _votes(killed_state)
     wal = killed_state / "affecta.db-wal"
