@@ -217,7 +217,7 @@ def planted(model: PreferenceModel, protocol: Any) -> dict[str, Any]:
             "true_best": model.true_best(area),
         }
     n = protocol.observers
-    needed = next(k for k in range(n + 2) if k > n or binomial_test(k, n) < ALPHA)
+    needed = next((k for k in range(n + 1) if binomial_test(k, n) < ALPHA), n + 1)
     w = model.win_matrix(room_from_label(protocol.validation_room).area)
     picks = []
     for pick in range(model.n_behaviors):
