@@ -103,12 +103,35 @@ def _binomial_log_weights(n: int, p: float) -> list[float]:
     return logs
 
 
-def _sum_exp(logs: Sequence[float]) -> float:
-    """sum(exp(x)) computed around the largest term, so tiny tails do not vanish early."""
+def _log_sum_exp(logs: Sequence[float]) -> float:
+    """log(sum(exp(x))) computed around the largest term, so tiny tails do not vanish early
+    (and a sum below the smallest float still has a logarithm)."""
     if not logs:
-        return 0.0
+        return -math.inf
     top = max(logs)
-    return math.exp(top) * math.fsum(math.exp(x - top) for x in logs)
+    return top + math.log(math.fsum(math.exp(x - top) for x in logs))
+
+
+def binomial_test_log(
+    k: int, n: int, p: float = 0.5, alternative: Alternative = "greater"
+) -> float:
+    """The natural logarithm of :func:`binomial_test`'s p-value.
+
+    For counts so lopsided that the p-value is below the smallest float (1,000,000 of
+    1,000,000 gives 2**-1,000,000), this is still finite, so a caller can say how small.
+    """
+    k, n = _check_kn(k, n)
+    p = _check_p(p)
+    _check_alternative(alternative)
+    logs = _binomial_log_weights(n, p)
+    if alternative == "greater":
+        tail = _log_sum_exp(logs[k:])
+    elif alternative == "less":
+        tail = _log_sum_exp(logs[: k + 1])
+    else:
+        threshold = logs[k] + math.log(_TWO_SIDED_SLACK)
+        tail = _log_sum_exp([x for x in logs if x <= threshold])
+    return min(0.0, tail - _log_sum_exp(logs))
 
 
 def binomial_test(k: int, n: int, p: float = 0.5, alternative: Alternative = "greater") -> float:
@@ -122,19 +145,9 @@ def binomial_test(k: int, n: int, p: float = 0.5, alternative: Alternative = "gr
     Each tail is summed directly (never as ``1 - other tail``), from probabilities built in
     log space outwards from the mode, so p-values far below machine epsilon keep their
     relative accuracy (~1e-12) and ``n`` in the tens of thousands is fast (milliseconds).
+    Below the smallest float the p-value is 0.0: :func:`binomial_test_log` still tells.
     """
-    k, n = _check_kn(k, n)
-    p = _check_p(p)
-    _check_alternative(alternative)
-    logs = _binomial_log_weights(n, p)
-    if alternative == "greater":
-        tail = _sum_exp(logs[k:])
-    elif alternative == "less":
-        tail = _sum_exp(logs[: k + 1])
-    else:
-        threshold = logs[k] + math.log(_TWO_SIDED_SLACK)
-        tail = _sum_exp([x for x in logs if x <= threshold])
-    return min(1.0, tail / _sum_exp(logs))
+    return math.exp(binomial_test_log(k, n, p, alternative))
 
 
 def _normal_sf(z: float) -> float:

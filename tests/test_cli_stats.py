@@ -40,6 +40,15 @@ def test_tiny_p_values_are_not_printed_as_zero(capsys):
     assert "exact binomial p = 8.078e-28" in out
 
 
+def test_p_values_below_the_smallest_float_are_given_by_their_power_of_ten(capsys):
+    # 0.5 ** 2000 = 10 ** (-2000 log10 2) = 10 ** -602.06: 8.710e-603, far below 2.2e-308
+    assert main(["stats", "binomial", "2000", "2000"]) == 0
+    out = capsys.readouterr().out
+    assert "exact binomial p = 8.710e-603" in out
+    # the normal approximation has no log form: it says it is below the smallest float
+    assert "normal approximation (continuity corrected) p < 2.2e-308" in out
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [

@@ -12,6 +12,7 @@ import pytest
 from app.stats import (
     TestResult,
     binomial_test,
+    binomial_test_log,
     binomial_test_normal,
     chi2_sf,
     mean_ci,
@@ -89,6 +90,19 @@ def test_binomial_large_n_matches_exact_integer_sums_even_in_the_far_tail():
     for k in (1500, 1600, 2000, 2400):
         exact = Fraction(sum(math.comb(n, i) for i in range(k, n + 1)), 2**n)
         assert binomial_test(k, n) == pytest.approx(float(exact), rel=1e-11), k
+
+
+def test_binomial_log_p_is_exact_where_the_p_value_underflows():
+    # P(X >= k) for n = 6000, p = 1/2, far below the smallest float (2.2e-308): its log from
+    # exact integer sums (log of the numerator less n log 2) against the test's
+    n = 6000
+    for k in (5000, 5900, 6000):
+        numerator = sum(math.comb(n, i) for i in range(k, n + 1))
+        expected = math.log(numerator) - n * math.log(2)
+        assert expected < math.log(2.2e-308)
+        assert binomial_test(k, n) == 0.0  # the float itself underflows
+        assert binomial_test_log(k, n) == pytest.approx(expected, rel=1e-12), k
+        assert binomial_test_log(n - k, n, alternative="less") == pytest.approx(expected, rel=1e-12)
 
 
 def test_binomial_n_ten_thousand_agrees_with_the_normal_approximation():

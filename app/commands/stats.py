@@ -8,9 +8,11 @@ anyone can check a validation result without scipy.
 from __future__ import annotations
 
 import argparse
+import math
+import sys
 
 from app.cli import UserError
-from app.stats import ALTERNATIVES, binomial_test, binomial_test_normal
+from app.stats import ALTERNATIVES, binomial_test_log, binomial_test_normal
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,8 +50,23 @@ MAX_N = 1_000_000
 
 
 def _format_p(value: float) -> str:
-    """Six decimals like the paper; scientific notation where six decimals would show 0."""
-    return f"{value:.6f}" if value >= 1e-4 else f"{value:.3e}"
+    """``= value``: six decimals like the paper, scientific notation where six decimals would
+    show 0, and ``< smallest float`` where the value underflowed to 0."""
+    if value == 0.0:
+        return f"< {sys.float_info.min:.1e} (below the smallest float)"
+    return f"= {value:.6f}" if value >= 1e-4 else f"= {value:.3e}"
+
+
+def _format_log_p(log_p: float) -> str:
+    """A p-value given by its natural logarithm, in the same notation as :func:`_format_p`,
+    also where the value itself is below the smallest float (it would print as 0)."""
+    if log_p > -700:  # exp() of this is a normal float
+        return _format_p(math.exp(log_p))
+    exponent = math.floor(log_p / math.log(10))
+    mantissa = 10 ** (log_p / math.log(10) - exponent)
+    if mantissa >= 9.9995:  # rounds up to 10.000
+        mantissa, exponent = mantissa / 10, exponent + 1
+    return f"= {mantissa:.3f}e{exponent:+d}"
 
 
 def _binomial(args: argparse.Namespace) -> int:
@@ -64,9 +81,9 @@ def _binomial(args: argparse.Namespace) -> int:
         raise UserError(f"stats binomial: K must not exceed N, got K={k} > N={n}")
     if not 0 < p0 < 1:
         raise UserError(f"stats binomial: --p must be strictly between 0 and 1, got {p0}")
-    exact = binomial_test(k, n, p0, args.alternative)
+    exact_log = binomial_test_log(k, n, p0, args.alternative)
     normal = binomial_test_normal(k, n, p0, args.alternative)
     print(f"k={k} n={n} p0={p0:g} alternative={args.alternative}")
-    print(f"exact binomial p = {_format_p(exact)}")
-    print(f"normal approximation (continuity corrected) p = {_format_p(normal)}")
+    print(f"exact binomial p {_format_log_p(exact_log)}")
+    print(f"normal approximation (continuity corrected) p {_format_p(normal)}")
     return 0
