@@ -56,8 +56,12 @@ def affecta_attributes(config: Config) -> Sequence[Sampler]:  # type: ignore[emp
 
     ``config`` is the effective :class:`app.config.Config`. A plugin's own settings are
     ``config.attributes[NAME].settings`` (the TOML table ``[attributes.NAME.settings]``, passed
-    on unchecked: check them, and raise to refuse them); enabling, weights and bounds from the
-    config are applied by the app, so a plugin need not look at them. Called once when plugins are
+    on unchecked: check them, and raise :class:`app.sampling.SettingsError` to refuse one, a bad
+    value as much as an unknown key, which the app then says as a config error; any other
+    exception counts the plugin as broken); enabling, weights and bounds from the config are
+    applied by the app, so a plugin need not look at them. Called once when plugins are
     loaded; each returned sampler is reused for every sample, so keep per-sample state in
-    ``start``. A sampler whose ``name`` another plugin already registered is refused.
+    ``start``. Return ``[]`` to offer nothing (``None`` is taken for a forgotten return and
+    reported). An attribute ``name`` two plugins both offer is measured by neither, unless one
+    of them is a built-in, which keeps its name.
     """

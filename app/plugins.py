@@ -26,13 +26,15 @@ robot out of what it learned.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import importlib.metadata as metadata
 import logging
 import math
 import os
-from collections.abc import Iterable, Sequence
+import traceback
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -195,31 +197,83 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
         try:
             c.obj = importlib.import_module(module)
         except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
-            c.error = f"cannot import {module}: {type(exc).__name__}: {exc}"
+            log.debug("plugin %s: importing %s failed", name, module, exc_info=True)
+            c.error = f"cannot import {module}: {_raised(exc)}"
         out.append(c)
     return out
 
 
 def _entry_point_candidates() -> list[_Candidate]:
+    """Every ``affecta`` entry point, imported; a plugin name two distributions claim is
+    refused for both, unimported (see :func:`_claimed_twice`)."""
     seen: set[tuple[str, str]] = set()
-    out = []
+    found = []
     for ep in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
         if (ep.name, ep.value) in seen:  # the same distribution found twice on sys.path
             continue
         seen.add((ep.name, ep.value))
+        found.append(ep)
+    claimed_twice = _claimed_twice(found)
+    out = []
+    for ep in found:
         dist = ep.dist
         c = _Candidate(
             ep.name,
             dist.version if dist is not None else "unknown",
-            dist.metadata["Name"] if dist is not None else "unknown distribution",
+            _distribution_name(ep),
             ep.value,
         )
-        try:
-            c.obj = ep.load()
-        except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
-            c.error = f"cannot import {ep.value}: {type(exc).__name__}: {exc}"
+        if ep.name in claimed_twice:
+            c.error = claimed_twice[ep.name]
+        else:
+            c.obj, c.error = _import_entry_point(ep)
         out.append(c)
     return out
+
+
+def _distribution_name(ep: metadata.EntryPoint) -> str:
+    return ep.dist.metadata["Name"] if ep.dist is not None else "unknown distribution"
+
+
+def _claimed_twice(found: Sequence[metadata.EntryPoint]) -> dict[str, str]:
+    """The problem of each plugin name that more than one installed distribution claims.
+
+    Only one plugin may have a name, and which distribution pluggy would take is the order
+    :mod:`importlib.metadata` finds them in, which nobody chose; the other would then take
+    over unannounced whenever the first one fails to import, and a map that learned one
+    plugin's readings would go on with another's. So neither is loaded, as for two plugins
+    offering one attribute.
+    """
+    by_name: dict[str, list[str]] = {}
+    for ep in found:
+        by_name.setdefault(ep.name, []).append(f"{_distribution_name(ep)} ({ep.value})")
+    return {
+        name: (
+            f"the plugin name {name!r} is claimed by {len(claims)} installed distributions: "
+            f"{', '.join(claims)}; none of them is loaded: uninstall all but one, or rename "
+            "an entry point"
+        )
+        for name, claims in by_name.items()
+        if len(claims) > 1
+    }
+
+
+def _import_entry_point(ep: metadata.EntryPoint) -> tuple[Any, str | None]:
+    """The entry point's object, or None and why it could not be imported."""
+    log.debug("plugin %s: importing %s", ep.name, ep.value)
+    try:
+        return ep.load(), None
+    except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
+        log.debug("plugin %s: importing %s failed", ep.name, ep.value, exc_info=True)
+        return None, f"cannot import {ep.value}: {_raised(exc)}"
+
+
+def _raised(exc: BaseException) -> str:
+    """``Type: message (at file:line)``: the line the plugin's own code raised at, so its
+    author need not rerun with ``-vv`` (which logs the whole traceback) to find it."""
+    frames = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {frames[-1].filename}:{frames[-1].lineno})" if frames else ""
+    return f"{type(exc).__name__}: {exc}{where}"
 
 
 def _code_candidates(extra: Iterable[tuple[str, Any]]) -> list[_Candidate]:
@@ -252,9 +306,11 @@ def load_plugins(
     config = config if config is not None else Config()
     if autoload is None:
         autoload = autoload_enabled()
-    candidates = _builtin_candidates(builtins)
+    with _loading("the built-in plugins"):
+        candidates = _builtin_candidates(builtins)
     if autoload:
-        candidates += _entry_point_candidates()
+        with _loading("the installed plugins' modules (entry points)"):
+            candidates += _entry_point_candidates()
     candidates += _code_candidates(extra)
 
     pm = make_manager()
@@ -262,13 +318,25 @@ def load_plugins(
     attributes: dict[str, Attribute] = {}
     clashes: dict[str, str] = {}
     for c in candidates:
-        infos.append(_register(pm, c, config, attributes, clashes))
+        with _loading(f"plugin {c.name} ({c.source}): its affecta_attributes hook"):
+            infos.append(_register(pm, c, config, attributes, clashes))
     _drop_clashes(attributes, infos, clashes)
     unclaimed = _check_config(config, attributes, infos, keep=keep_unknown_sections)
     ordered = {name: attributes[name] for name in sorted(attributes)}
     return Plugins(
         manager=pm, plugins=tuple(infos), attributes=ordered, unclaimed_sections=unclaimed
     )
+
+
+@contextlib.contextmanager
+def _loading(what: str) -> Iterator[None]:
+    """Say what was being loaded when a Ctrl-C ends a load that hangs (a plugin's import or
+    hook waiting on a device, a lock, the network): otherwise nothing tells which plugin."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        log.error("interrupted while loading %s; is it stuck? (-vv logs each step)", what)
+        raise
 
 
 def _refuse(c: _Candidate, problem: str) -> PluginInfo:
@@ -307,15 +375,21 @@ def _register(
         if impl.plugin_name != c.name:
             continue
         kwargs = {"config": config}
+        log.debug("plugin %s: calling its affecta_attributes()", c.name)
         try:
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
         except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
             where = f"attributes.{exc.attribute}.settings"
             raise ConfigError(config.source, where, f"plugin {c.name}: {exc}") from None
         except (Exception, SystemExit) as exc:  # (a hook's sys.exit() is its error too)
-            errors.append(f"affecta_attributes() raised {type(exc).__name__}: {exc}")
+            log.debug("plugin %s: affecta_attributes() raised", c.name, exc_info=True)
+            errors.append(f"affecta_attributes() raised {_raised(exc)}")
             continue
-        if result is None:
+        if result is None:  # (a forgotten return: it would silently offer nothing)
+            errors.append(
+                "affecta_attributes() returned None: return a list of samplers "
+                "(an empty list to offer none)"
+            )
             continue
         if isinstance(result, str | bytes) or not isinstance(result, Sequence | set | frozenset):
             errors.append(f"affecta_attributes() must return a list of samplers, got {result!r}")
@@ -331,6 +405,12 @@ def _register(
             except Exception as exc:  # a property that raises, a declaration of a wrong type
                 errors.append(
                     f"sampler refused: reading its declarations raised {type(exc).__name__}: {exc}"
+                )
+                continue
+            if attribute.name in taken and taken[attribute.name].plugin == c.name:
+                errors.append(
+                    f"sampler refused: affecta_attributes() returned two samplers named "
+                    f"{attribute.name!r}; the first is measured"
                 )
                 continue
             if attribute.name in taken:

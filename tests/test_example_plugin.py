@@ -142,3 +142,13 @@ def test_the_examples_own_tests_pass_against_the_installed_plugin(site):
     assert result.returncode == 0, result.stdout + result.stderr
     tests = sum(t.read_text().count("\ndef test_") for t in (EXAMPLE / "tests").glob("test_*.py"))
     assert f"{tests} passed" in result.stdout  # every one ran: none skipped or uncollected
+
+
+def test_a_bad_setting_value_is_a_config_error_not_a_missing_attribute(site, tmp_path):
+    config = tmp_path / "robot.toml"
+    config.write_text("[attributes.light_level.settings]\nframes = 0\n")
+    result = affecta(site, "--config", str(config), "plugins")
+    assert result.returncode == 2, result.stderr
+    assert (
+        "attributes.light_level.settings: plugin light_level: need frames >= 1" in result.stderr
+    )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import textwrap
 
 import pytest
@@ -404,3 +405,88 @@ def test_a_plugin_refusing_its_settings_is_a_config_error_and_built_ins_take_non
     typo = config_from_dict({"attributes": {"audio_level": {"settings": {"window": 2}}}})
     with pytest.raises(ConfigError, match=r"audio_level\.settings: the built-in audio_level has"):
         load_plugins(typo, autoload=False)
+
+
+def test_a_plugin_name_two_distributions_claim_loads_neither(site, caplog):
+    """Which of two same-named entry points pluggy would take is the order importlib finds
+    them in; the other would take over unannounced whenever the first failed to import."""
+    site("affecta-vib", "affecta_vib", sampler_source("floor_vibration"), entry="vib")
+    site("affecta-vib3", "affecta_vib3", sampler_source("floor_vibration"), entry="vib")
+    site("affecta-fine", "affecta_fine", sampler_source("fine"))
+    plugins = load_plugins(autoload=True, builtins=())
+    claimants = [p for p in plugins.plugins if p.name == "vib"]
+    assert sorted(p.source for p in claimants) == ["affecta-vib", "affecta-vib3"]
+    for info in claimants:
+        assert not info.loaded
+        assert "claimed by 2 installed distributions" in info.errors[0]
+        assert "affecta-vib (affecta_vib)" in info.errors[0]
+        assert "affecta-vib3 (affecta_vib3)" in info.errors[0]
+    assert list(plugins.attributes) == ["fine"]
+    # neither module was even imported
+    assert "affecta_vib" not in sys.modules and "affecta_vib3" not in sys.modules
+
+
+def test_the_other_claimant_does_not_take_over_when_one_fails_to_import(site):
+    site("affecta-vib", "affecta_vib", "raise ImportError('needs libvib')\n", entry="vib")
+    site("affecta-vib3", "affecta_vib3", sampler_source("floor_vibration"), entry="vib")
+    plugins = load_plugins(autoload=True, builtins=())
+    assert "floor_vibration" not in plugins.attributes
+    assert all(not p.loaded for p in plugins.plugins if p.name == "vib")
+
+
+def test_a_hook_that_returns_none_says_so_rather_than_offering_nothing(caplog):
+    class Forgot:
+        @hookimpl
+        def affecta_attributes(self, config):
+            [make_sampler("size")]  # (no return)
+
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("forgot", Forgot())])
+    (info,) = plugins.plugins
+    assert info.attributes == ()
+    assert any("returned None" in e for e in info.errors), info.errors
+    assert "plugin forgot (code): affecta_attributes() returned None" in caplog.text
+
+
+def test_two_samplers_of_one_name_from_one_plugin_are_said_as_such():
+    class Twice:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return [make_sampler("size"), make_sampler("size")]
+
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("twice", Twice())])
+    (info,) = plugins.plugins
+    assert [a.name for a in info.attributes] == ["size"]
+    assert info.errors == (
+        "sampler refused: affecta_attributes() returned two samplers named 'size'; "
+        "the first is measured",
+    )
+    assert list(plugins.attributes) == ["size"]
+
+
+def test_a_plugin_error_names_the_line_that_raised(site, caplog):
+    site("affecta-bad", "affecta_bad", "x = 1\nraise RuntimeError('no device')\n")
+
+    class Raises:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise KeyError("calibration")
+
+    with caplog.at_level(logging.DEBUG, logger="app.plugins"):
+        plugins = load_plugins(autoload=True, builtins=(), extra=[("raises", Raises())])
+    infos = {p.name: p for p in plugins.plugins}
+    assert infos["affecta_bad"].errors[0].endswith("affecta_bad.py:2)")
+    assert "RuntimeError: no device (at " in infos["affecta_bad"].errors[0]
+    here = Raises.affecta_attributes.__code__
+    assert f"(at {here.co_filename}:{here.co_firstlineno + 2})" in infos["raises"].errors[0]
+    assert "Traceback" in caplog.text  # -vv: the whole traceback
+
+
+def test_an_interrupted_load_names_what_was_being_loaded(caplog):
+    class Hangs:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise KeyboardInterrupt  # (as a Ctrl-C in a hook that waits)
+
+    with pytest.raises(KeyboardInterrupt):
+        load_plugins(autoload=False, builtins=(), extra=[("hangs", Hangs())])
+    assert "interrupted while loading plugin hangs (code)" in caplog.text

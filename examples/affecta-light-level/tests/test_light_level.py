@@ -42,3 +42,7 @@ def test_its_settings_come_from_the_config():
     typo = config_from_dict({"attributes": {"light_level": {"settings": {"frame": 5}}}})
     with pytest.raises(SettingsError, match=r"unknown setting\(s\) \['frame'\]"):
         affecta_attributes(typo)
+    # a bad value is the user's to fix too, not a broken plugin
+    zero = config_from_dict({"attributes": {"light_level": {"settings": {"frames": 0}}}})
+    with pytest.raises(SettingsError, match="need frames >= 1"):
+        affecta_attributes(zero)

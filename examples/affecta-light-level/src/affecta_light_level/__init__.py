@@ -84,4 +84,7 @@ def affecta_attributes(config: Any) -> list[LightLevel]:
         raise SettingsError(
             "light_level", f"unknown setting(s) {unknown}; the settings are {sorted(SETTINGS)}"
         )
-    return [LightLevel(**{**SETTINGS, **settings})]
+    try:
+        return [LightLevel(**{**SETTINGS, **settings})]
+    except (TypeError, ValueError) as exc:  # a bad value ("frames = 0"): the user's to fix
+        raise SettingsError("light_level", str(exc)) from None
