@@ -149,6 +149,4 @@ def test_a_bad_setting_value_is_a_config_error_not_a_missing_attribute(site, tmp
     config.write_text("[attributes.light_level.settings]\nframes = 0\n")
     result = affecta(site, "--config", str(config), "plugins")
     assert result.returncode == 2, result.stderr
-    assert (
-        "attributes.light_level.settings: plugin light_level: need frames >= 1" in result.stderr
-    )
+    assert "attributes.light_level.settings: plugin light_level: need frames >= 1" in result.stderr
