@@ -8,7 +8,9 @@ the last included, the robot backs off and turns away by a random angle. (Ending
 wall left whatever came next, a performance above all, to drive its first move into it: the
 safety guard broke off the show, and the person watched it again from the start.) A run
 that meets nothing within the time limit counts as the limit: a room too big to cross is a
-very big room, not a failed measurement. A run that cannot start (the driver refuses to move
+very big room, not a failed measurement. A run during which the sensors go quiet (the driver
+then stops the wheels) is not timed, since the clock ran on while the robot stood; a new run
+starts where it stopped. A run that cannot start (the driver refuses to move
 forward, e.g. still against the wall) is retried after backing off; too many of those, or a
 cliff or wheel drop, and the sample fails (the app marks the attribute missing). A cliff or
 wheel drop while backing off after the last run ends the sample with its three runs: they
@@ -187,6 +189,14 @@ class TimeOfDrive:
         refused = self._command(lambda: self._base.drive_straight(self.speed_mm_s))
         if refused == "bump":
             self._begin_reverse(now)  # refused: still against something; back off and retry
+        elif refused == "stale" and self._drove:
+            # the sensors went quiet mid-run and the driver stopped the wheels: the clock ran
+            # on while the robot stood (or, with the link down, drove on unseen), so this run
+            # is not timed; a new one starts from here once the sensors are back
+            log.info("time_of_drive: the sensors went quiet during a run; it is not timed")
+            self._begin_drive(now)
+        elif refused == "stale":
+            self._drive_from = now  # not moving yet: waiting for the sensors is not driving
         elif refused is None:
             self._drove = True
 

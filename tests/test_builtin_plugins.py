@@ -100,6 +100,37 @@ def test_a_run_that_meets_something_before_a_wheel_turns_is_retried_not_timed():
     assert min(runs) >= 2 * tick_s - 1e-9, sorted(runs)[:5]
 
 
+def test_a_run_during_which_the_sensors_go_quiet_is_not_timed():
+    """A 0.4 s stall of the sensor stream mid-run: the driver stops the wheels, the clock runs
+    on. That run is not timed (its standing time once counted as driving); a new run goes on
+    from where the robot stopped, so the reading is the rest of the way to the same wall."""
+    tick_s = 0.05
+
+    def sample(stall_s: float) -> tuple[list[float], int]:
+        sampler = TimeOfDrive(seed=3)
+        first_attempt_forward = 0
+
+        def on_tick(robot):
+            nonlocal first_attempt_forward
+            left, right = robot.sim.roomba.wheel_velocities
+            if sampler._phase == "drive" and sampler._attempts == 1 and left == right > 0:
+                first_attempt_forward += 1
+                if stall_s and first_attempt_forward == 3:
+                    robot.sim.roomba.pause_stream(stall_s)
+
+        with simulated_robot("6x5", seed=3) as robot:
+            measure([sampler], robot=robot, tick_s=tick_s, on_tick=on_tick)
+        return sampler.times, first_attempt_forward
+
+    clean, _ = sample(0.0)
+    stalled, driven_before = sample(0.4)
+    assert len(stalled) == 3
+    assert 3 <= driven_before < clean[0] / tick_s / 2  # the stall voided the first run early
+    # the timed run is the way left after what was driven before the stall, to a tick
+    assert stalled[0] == pytest.approx(clean[0] - driven_before * tick_s, abs=tick_s + 1e-9)
+    assert stalled[1:] == pytest.approx(clean[1:])  # the same wall met: the rest as before
+
+
 def test_a_sample_leaves_the_robot_with_room_ahead_for_a_performance():
     """What follows a measurement in a round is a performance, whose first move drives
     forward: the robot must not be left facing the wall it measured up to."""
