@@ -39,10 +39,11 @@ import os
 import signal
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, ClassVar
 
 import numpy as np
 import py_trees
@@ -276,7 +277,16 @@ class _TransitionRecorder:
 
 
 class Runtime:
-    """The tree, the robot, the memory and the world, ticked by one loop. Use :meth:`open`."""
+    """The tree, the robot, the memory and the world, ticked by one loop. Use :meth:`open`.
+
+    One open at a time in a process: a round's state (the steps done, the node, the pair,
+    the answer) is on py_trees' blackboard, which is process-global, so a second runtime
+    would skip the steps the first had done and reset the first's round. A second one is
+    refused until the first is closed (:func:`_refuse_a_second`).
+    """
+
+    #: The runtime open in this process, if any (weakly: one dropped unclosed does not count).
+    _open: ClassVar[weakref.ref[Runtime] | None] = None
 
     def __init__(
         self,
@@ -293,6 +303,7 @@ class Runtime:
     ) -> None:
         from behaviors.common import init_blackboard
 
+        _refuse_a_second()
         self.config = config
         self.mode = mode
         self.root = root
@@ -322,6 +333,7 @@ class Runtime:
         # systemd's watchdog runs in real time even when the robot is simulated
         self._watchdog = systemd.WatchdogFeeder(MonotonicClock())
         init_blackboard()
+        Runtime._open = weakref.ref(self)
         self.tree = py_trees.trees.BehaviourTree(root)
         self.tree.setup(services=services)
         self._recorder = _TransitionRecorder(
@@ -363,6 +375,7 @@ class Runtime:
         extra vote sources polled each tick (terminal, buttons). On an error everything
         opened so far is closed again.
         """
+        _refuse_a_second()  # (before anything is opened)
         from app.hardware import build_robot
         from app.map_attributes import (
             check_measured_like_before,
@@ -732,6 +745,8 @@ class Runtime:
         if self._closed:
             return
         self._closed = True
+        if Runtime._open is not None and Runtime._open() is self:
+            Runtime._open = None
         systemd.stopping()
         steps: list[tuple[str, Callable[[], object]]] = [
             ("tree", lambda: self.root.stop(Status.INVALID)),
@@ -765,6 +780,17 @@ class Runtime:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _refuse_a_second() -> None:
+    """RuntimeError while another runtime is open in this process (see :class:`Runtime`)."""
+    other = Runtime._open() if Runtime._open is not None else None
+    if other is not None and not other._closed:
+        raise RuntimeError(
+            f"another runtime ({other.mode}, state in {other.state_dir}) is open in this "
+            "process: py_trees' blackboard is process-global, so two trees would share one "
+            "round's state; close it first (or run the second robot in another process)"
+        )
 
 
 def _participant_in_run(world: Any, memory: Any) -> Callable[[], str | None]:

@@ -233,6 +233,20 @@ def quick_config(seed: int = 0, **sections: Any) -> Config:
     return sim_config(seed, **data)
 
 
+def seeded(config: Config, seed: int) -> Config:
+    """``config`` with everything seeded by ``seed``, as ``affecta simulate --seed`` does: the
+    simulated robot and room, the people, the runtime's choices and the map."""
+    return dataclasses.replace(
+        config,
+        robot=dataclasses.replace(
+            config.robot, sim=dataclasses.replace(config.robot.sim, seed=seed)
+        ),
+        sim=dataclasses.replace(config.sim, seed=seed),
+        runtime=dataclasses.replace(config.runtime, seed=seed),
+        map=dataclasses.replace(config.map, seed=seed),
+    )
+
+
 def open_runtime(
     state: str | Path,
     mode: str = "train",
@@ -241,17 +255,26 @@ def open_runtime(
     room: str = "2x3",
     people: int = 1,
     no_answer: float = 0.0,
-    seed: int = 0,
+    seed: int | None = None,
 ) -> Runtime:
     """The app's :class:`~app.runtime.Runtime` for ``mode``, with its store in ``state``, in
     ``room`` with ``people`` simulated people (the first arrives within seconds; each sits
     1-2 m away; a share ``no_answer`` never answers). Tick it with ``rt.step()`` or
-    :func:`run_until`; close it when done. The tree is the config's (``[tree] factory``)."""
+    :func:`run_until`; close it when done. The tree is the config's (``[tree] factory``).
+
+    ``seed`` seeds everything, a given ``config`` included (:func:`seeded`), so a sweep over
+    seeds with one config varies the robot and the map as well as the people; None keeps a
+    given config's seeds (the people then follow seed 0), or is :func:`quick_config`'s 0.
+    Only one runtime can be open at a time in a process (see :class:`~app.runtime.Runtime`).
+    """
     from app.runtime import Runtime
     from app.sim.world import SimWorld
 
-    cfg = config if config is not None else quick_config(seed)
-    world = SimWorld(room, gap_s=1.0, no_answer=no_answer, seed=seed)
+    if config is None:
+        cfg = quick_config(seed or 0)
+    else:
+        cfg = config if seed is None else seeded(config, seed)
+    world = SimWorld(room, gap_s=1.0, no_answer=no_answer, seed=seed or 0)
     rt = Runtime.open(cfg, mode, state_dir=Path(state), world=world)
     world.add_people(people, start=0.0)
     return rt
@@ -261,7 +284,10 @@ def run_until(
     rt: Runtime, what: str, until: Callable[[Runtime], bool], seconds: float = 900.0
 ) -> None:
     """Tick ``rt`` until ``until(rt)`` holds; AssertionError naming ``what`` (and where the
-    tree was) if ``seconds`` of simulated time pass first."""
+    tree was) if ``seconds`` of simulated time pass first. Already true: no tick at all, so
+    a wait for a state that lasts one tick cannot step past it."""
+    if until(rt):
+        return
     if rt.run(until=until, seconds=seconds, handle_signals=False) != "until":
         raise AssertionError(
             f"{what}: not within {seconds:g} simulated s (the tree is at {tip_name(rt)!r})"
@@ -287,6 +313,7 @@ __all__ = [
     "quick_config",
     "run_sampler",
     "run_until",
+    "seeded",
     "sim_config",
     "simulated_robot",
     "statuses",

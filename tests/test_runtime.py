@@ -478,3 +478,30 @@ def test_a_stop_during_a_long_tick_outside_a_plugin_waits_for_the_tick_to_finish
     err = capsys.readouterr().err
     assert code == 130 and "stuck in one tick" not in err, err
     assert time.monotonic() - started >= 4.0  # the slow step was let finish
+
+
+def test_a_second_runtime_in_one_process_is_refused_until_the_first_is_closed(tmp_path):
+    """The round's state is on py_trees' process-global blackboard: a second tree would skip
+    the steps the first had done (and record nothing) and reset the first's round."""
+    first = open_runtime(tmp_path / "a", "train", seed=5)
+    try:
+        with pytest.raises(RuntimeError, match=r"another runtime .* is open in this process"):
+            open_runtime(tmp_path / "b", "train", seed=5)
+        assert not (tmp_path / "b" / "affecta.db").exists()  # refused before opening anything
+    finally:
+        first.close()
+    second = open_runtime(tmp_path / "b", "train", seed=5)  # once closed, fine
+    second.close()
+
+
+def test_open_runtime_seeds_a_given_config_too(tmp_path):
+    config = quick_config()  # seed 0 in the config; the sweep's seed comes with the call
+    firsts = []
+    for seed in (1, 2):
+        rt = open_runtime(tmp_path / str(seed), "train", config=config, seed=seed)
+        try:
+            assert (rt.config.runtime.seed, rt.config.robot.sim.seed) == (seed, seed)
+            firsts.append(rt.memory.map.vectors[0, 0].copy())
+        finally:
+            rt.close()
+    assert not np.array_equal(firsts[0], firsts[1])  # the maps differ with the seed
