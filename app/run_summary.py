@@ -24,11 +24,21 @@ class RoomBest:
     total_votes: int
 
 
+#: The room of measurements and interactions the store has no room for (``affecta run``
+#: without ``--room``): reported under this label, never dropped.
+UNKNOWN_ROOM = "unknown"
+
+
+def room_label(room: str | None) -> str:
+    """The label a stored room is reported under: its own, or :data:`UNKNOWN_ROOM`."""
+    return UNKNOWN_ROOM if room is None else room
+
+
 def best_per_room(counts: list[VoteCount]) -> list[RoomBest]:
     """Per room: the behaviour with the highest fitness (ties: more votes, then lower index)."""
     by_room: dict[str, list[VoteCount]] = defaultdict(list)
     for c in counts:
-        by_room[c.room or "unknown"].append(c)
+        by_room[room_label(c.room)].append(c)
     out = []
     for room, rows in sorted(by_room.items()):
         voted = [r for r in rows if r.votes > 0]
@@ -52,7 +62,13 @@ def missing_readings(measurements: list[Any]) -> dict[str, int]:
 
 
 def summarise(store: Store, *, run_id: int | None = None) -> dict[str, Any]:
-    """Totals, this run's contexts and interactions, and the best behaviour per room."""
+    """Totals, this run's contexts and interactions, and the best behaviour per room, all
+    read at one moment of the store (a running robot may be writing to it)."""
+    with store.snapshot():
+        return _summarise(store, run_id)
+
+
+def _summarise(store: Store, run_id: int | None) -> dict[str, Any]:
     totals = store.totals()
     measurements = store.measurements(run_id=run_id)
     interactions = store.interactions(run_id=run_id)

@@ -558,6 +558,35 @@ class Store:
                     with suppress(sqlite3.Error):
                         self._conn.execute("ROLLBACK")
 
+    @contextmanager
+    def snapshot(self) -> Iterator[None]:
+        """Reads that all see one moment of the store, however a robot writes to it meanwhile.
+
+        A read transaction: with the write-ahead log, SQLite keeps the snapshot its first read
+        took until the transaction ends. Without it every query sees the store as it is then
+        (autocommit), so a report or ``status`` of a running robot's store mixed counts from
+        before and after a vote: a room's votes one fewer than the total of a store with one
+        room. Inside a write transaction or another snapshot it adds nothing. For one thread's
+        reads: another thread's write on this connection would wait for it to end.
+        """
+        with self._lock:
+            if self._closed:
+                raise StoreError(f"{self._path}: the store is closed")
+            if self._conn.in_transaction:
+                nested = True
+            else:
+                nested = False
+                with self._errors("cannot start a read transaction"):
+                    self._conn.execute("BEGIN DEFERRED")
+        try:
+            yield
+        finally:
+            if not nested:
+                with self._lock:
+                    if self._conn.in_transaction:
+                        with suppress(sqlite3.Error):
+                            self._conn.execute("COMMIT")
+
     def _check_writable(self) -> None:
         if self._closed:
             raise StoreError(f"{self._path}: the store is closed")

@@ -263,3 +263,67 @@ def test_a_report_killed_after_its_swap_stays_the_new_one(tmp_path):
         assert sorted(p.name for p in out.glob("*.*") if p.is_file()) == ["a.png", "report.md"]
         (stage / "report.md").write_text("newest")
     assert (out / "report.md").read_text() == "newest" and not (out / "a.png").exists()
+
+
+def test_votes_of_a_store_with_no_room_recorded_are_reported_under_unknown(state, tmp_path):
+    """``affecta run`` without ``--room`` records no room: its votes are the report's too."""
+    import shutil
+    import sqlite3
+
+    copy = tmp_path / "noroom"
+    shutil.copytree(state, copy)
+    with sqlite3.connect(store_path(copy)) as db:
+        db.execute("UPDATE interactions SET room = NULL")
+        db.execute("UPDATE measurements SET room = NULL")
+    db.close()
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert list(s["rooms"]) == ["unknown"]
+    unknown = s["rooms"]["unknown"]
+    assert unknown["votes"] == s["votes"] > 0 and unknown["interactions"] == s["interactions"]
+    assert unknown["best_behavior"] is not None
+    assert "fitness" in s["figures"]  # drawn from those votes
+    assert "| unknown |" in (out / "report.md").read_text()
+
+
+def test_a_report_reads_one_moment_of_a_store_a_robot_writes_to(state, tmp_path, monkeypatch):
+    """Every count of a report from one snapshot: an interaction recorded while it is written
+    (here, while the figures are drawn) is in none of its numbers rather than in some."""
+    import shutil
+
+    from app.experiment import report
+
+    copy = tmp_path / "live"
+    shutil.copytree(state, copy)
+    with Store.open(store_path(copy), create=False, readonly=True) as store:
+        before = store.totals()
+        last = store.interactions()[-1]
+    draw = report.write_figures
+
+    def write_figures_while_an_interaction_comes(*args, **kwargs):
+        written = draw(*args, **kwargs)
+        with Store.open(store_path(copy)) as writer, writer.transaction():  # the robot's
+            writer.add_interaction(
+                run_id=last.run_id,
+                wall=0.0,
+                mono=0.0,
+                node=(0, 0),
+                shown=(1, 2),
+                winner=None,  # (a timed-out question: the simplest row a robot writes)
+                source="none",
+                strategy="uniform",
+                person=None,
+                room=last.room,
+                event_seq=None,
+            )
+        return written
+
+    monkeypatch.setattr(report, "write_figures", write_figures_while_an_interaction_comes)
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert (s["interactions"], s["votes"]) == (before.interactions, before.votes)
+    assert sum(r["interactions"] for r in s["rooms"].values()) <= s["interactions"]
+    with Store.open(store_path(copy), create=False, readonly=True) as store:
+        assert store.totals().interactions == before.interactions + 1  # it did come

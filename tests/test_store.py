@@ -597,3 +597,23 @@ def test_a_reader_who_may_not_write_the_directory_reads_a_cleanly_closed_store(t
     assert read.returncode == 0, read.stderr
     assert read.stdout.split() == ["30", "30"]
     assert sorted(p.name for p in shut.iterdir()) == [DB_NAME]  # nothing made beside it
+
+
+def test_a_snapshot_sees_one_moment_while_another_connection_writes(tmp_path):
+    path = filled_store_file(tmp_path / DB_NAME, rows=5)
+    with Store.open(path, create=False, readonly=True) as reader:
+        with reader.snapshot():
+            before = reader.totals().interactions
+            # a robot records a vote meanwhile, on its own connection
+            with sqlite3.connect(path) as writer:
+                writer.execute(
+                    "INSERT INTO interactions(run_id, wall, mono, node_row, node_col, "
+                    "shown_first, shown_second, winner, source, strategy) "
+                    "VALUES (1, 1.0, 9.0, 0, 0, 1, 2, NULL, 'none', 'thompson')"
+                )
+            writer.close()
+            assert reader.totals().interactions == before  # still the snapshot's moment
+            assert len(reader.interactions()) == before
+            with reader.snapshot():  # nested: the same moment
+                assert reader.totals().interactions == before
+        assert reader.totals().interactions == before + 1  # after it: the store as it is now

@@ -36,6 +36,7 @@ from app.experiment.summary import (
     rooms_in,
 )
 from app.learning import BestRule, Strategy
+from app.run_summary import room_label
 from app.stats import binomial_test, binomial_test_normal
 from app.store import Store, store_path
 
@@ -466,17 +467,21 @@ def write_store_report(
     out = output_dir(out)
     labels = behaviour_names()
     with staged_report(out, REPORT_FILES) as stage:
-        with Store.open(store_path(state_dir), create=False, readonly=True) as store:
+        with (
+            Store.open(store_path(state_dir), create=False, readonly=True) as store,
+            store.snapshot(),  # (every count and figure of one moment: a robot may be writing)
+        ):
             if not store.has_map():
                 raise ValueError(f"{state_dir}: the store holds no map yet")
             rooms = rooms_in(store)
             cm = store.latest_map()
             strategy = strategy_for(store) if strategy_for is not None else None
             best_rule = strategy.best if strategy is not None else None
+            measurements = store.measurements()
             trained = [
                 r
                 for r in rooms
-                if any(m.room == r and m.mode != "validate" for m in store.measurements(room=r))
+                if any(room_label(m.room) == r and m.mode != "validate" for m in measurements)
             ]
             stats = [room_stats(store, r, cm.n_behaviors) for r in trained]
             validation_nodes = room_nodes(store, cm, validation=True)

@@ -28,17 +28,17 @@ import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from app.context_map import ContextMap
 from app.experiment.protocol import ALPHA, ProtocolRun
-from app.run_summary import best_per_room
+from app.run_summary import best_per_room, room_label
 from app.sim.people import PreferenceModel
 from app.sim.room import room_from_label
 from app.stats import binomial_test, vote_distribution_test, wilson_interval
-from app.store import Interaction, Store
+from app.store import Interaction, Measurement, Store
 
 #: The paper's reported numbers (Results), for the report's comparison.
 PAPER: dict[str, dict[str, Any]] = {
@@ -103,11 +103,12 @@ def room_stats(store: Store, room: str, n_behaviors: int = 4) -> RoomStats:
     shown = [0] * n_behaviors
     votes = [0] * n_behaviors
     wins = [0] * n_behaviors
-    for c in store.vote_counts():
-        if c.room == room and 0 <= c.behavior < n_behaviors:
+    counts = store.vote_counts()
+    for c in counts:
+        if room_label(c.room) == room and 0 <= c.behavior < n_behaviors:
             shown[c.behavior], votes[c.behavior], wins[c.behavior] = c.shown, c.votes, c.wins
-    interactions = store.interactions(room=room)
-    best = next((b.behavior for b in best_per_room(store.vote_counts()) if b.room == room), None)
+    interactions = _in_room(store.interactions(), room)
+    best = next((b.behavior for b in best_per_room(counts) if b.room == room), None)
     voted = [b for b in range(n_behaviors) if votes[b]]
     worst = min(voted, key=lambda b: (wins[b] / votes[b], -votes[b], -b)) if voted else None
     return RoomStats(
@@ -117,21 +118,28 @@ def room_stats(store: Store, room: str, n_behaviors: int = 4) -> RoomStats:
         wins=tuple(wins),
         interactions=len(interactions),
         voted=sum(1 for i in interactions if i.winner is not None),
-        measurements=len([m for m in store.measurements(room=room) if m.mode != "validate"]),
+        measurements=len([m for m in _in_room(store.measurements(), room) if m.mode != "validate"]),
         best=best,
         worst=worst,
     )
 
 
+_Roomed = TypeVar("_Roomed", Measurement, Interaction)
+
+
+def _in_room(rows: list[_Roomed], room: str) -> list[_Roomed]:
+    """The rows reported under the label ``room`` (:func:`app.run_summary.room_label`)."""
+    return [r for r in rows if room_label(r.room) == room]
+
+
 def rooms_in(store: Store) -> list[str]:
-    """Every room label the store's measurements or interactions name, in first-seen order."""
+    """Every room label the store's measurements or interactions name, in first-seen order;
+    rows with no room (``affecta run`` without ``--room``) are :data:`UNKNOWN_ROOM`'s."""
     seen: dict[str, None] = {}
     for m in store.measurements():
-        if m.room is not None:
-            seen.setdefault(m.room, None)
+        seen.setdefault(room_label(m.room), None)
     for i in store.interactions():
-        if i.room is not None:
-            seen.setdefault(i.room, None)
+        seen.setdefault(room_label(i.room), None)
     return list(seen)
 
 
@@ -144,12 +152,12 @@ def room_nodes(store: Store, cm: ContextMap, *, validation: bool = False) -> dic
     """
     out: dict[str, Counter] = {}
     for m in store.measurements():
-        if m.room is None or (m.mode == "validate") != validation:
+        if (m.mode == "validate") != validation:
             continue
         vector = np.asarray(m.vector, dtype=np.float64)
         if vector.size != cm.n_attributes or np.all(np.isnan(vector)):
             continue
-        out.setdefault(m.room, Counter())[cm.locate(vector)] += 1
+        out.setdefault(room_label(m.room), Counter())[cm.locate(vector)] += 1
     return out
 
 
