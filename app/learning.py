@@ -14,7 +14,8 @@ Three strategies are registered in :data:`STRATEGIES` and built from the config 
 ``thompson`` (the default)
     Beta-Bernoulli Thompson sampling on the same wins/votes statistic. In simulation with
     Bradley-Terry participants fitted to the paper's win rates it finds the true best behaviour
-    more often than the paper's schedule, with less regret (see DESIGN.md).
+    more often than the paper's schedule, with less regret (docs/experiment.md has the
+    100-seed comparison).
 ``paper``
     The paper's epsilon-greedy explore/verify schedule, for reproducing the paper.
 ``uniform``

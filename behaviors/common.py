@@ -1,8 +1,8 @@
 """What every behaviour shares: the services it is given in ``setup()``, the round's state on
 the blackboard, and :class:`Step`, the lifecycle template the task's behaviours follow.
 
-The lifecycle (DESIGN.md): ``__init__`` takes configuration only, so a tree can be built and
-drawn with no robot; ``setup(services=...)`` hands over the hardware and the model;
+The lifecycle (py_trees' own, kept strictly here): ``__init__`` takes configuration only, so
+a tree can be built and drawn with no robot; ``setup(services=...)`` hands over the hardware and the model;
 ``initialise()`` resets; ``update()`` does one bounded step of work and never waits;
 ``terminate()`` cleans up and may run twice (py_trees calls it with SUCCESS, then INVALID).
 

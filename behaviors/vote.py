@@ -7,7 +7,10 @@ before the deadline is *no vote*: ``ANSWER`` is None and Learn records the inter
 a winner. Nothing is ever guessed, and nothing accepted is dropped: an answer the box took
 (the web page told the person "accepted") counts even when it came in the same moment as
 the deadline, a hazard that pre-empts the step, or the app stopping. :meth:`AskForVote.on_stop`
-keeps it for Learn, and :meth:`behaviors.learn.Learn.shutdown` records it on a stop. The whole
+keeps it for Learn, and :meth:`behaviors.learn.Learn.shutdown` records it on a stop. A question
+the safety guard pre-empts before anyone answered stays open while the robot recovers (a hand
+on the bumper while it asks is common, and the person's answer meanwhile counts); the step
+takes that answer when it resumes, or asks again. The whole
 "ask for a vote" of the paper (intro, perform the first, perform the second, this question) is
 assembled in :mod:`trees`.
 """
@@ -18,7 +21,7 @@ import logging
 
 from py_trees.common import Status
 
-from app.votes import Question
+from app.votes import Answer, Question
 from app.web.schema import publish_speech
 from behaviors.common import ANSWER, NODE, PAIR, PERSON, Step, done_steps
 
@@ -39,11 +42,29 @@ class AskForVote(Step):
         self.question = question
         self.timeout_s = timeout_s
         self._question: Question | None = None
+        self._kept: Question | None = None  # left open over a pre-emption (see the module doc)
+        self._carried: Answer | None = None
 
     def on_start(self) -> None:
         s = self.s
         node, pair, person = self.bb.get(NODE), self.bb.get(PAIR), self.bb.get(PERSON)
         self._question = None
+        kept = self._kept
+        self._carried = self._take_kept()
+        if (
+            self._carried is not None
+            and kept is not None
+            and (
+                node is None
+                or pair is None
+                or (kept.node, (kept.first, kept.second)) != (tuple(node), tuple(pair))
+            )
+        ):
+            # (the round was begun anew meanwhile: that answer was about another pair)
+            log.warning("vote: an answer to an earlier question (%s) is not this round's", kept.id)
+            self._carried = None
+        if self._carried is not None:
+            return  # answered while the robot recovered: nothing to ask again
         if node is None or pair is None:
             return
         first, second = pair
@@ -60,7 +81,22 @@ class AskForVote(Step):
         s.robot.face.show("thinking", 1)
         publish_speech(s.hub, s.clock.now(), text=self.question, speaking=True)
 
+    def _take_kept(self) -> Answer | None:
+        """Close the question kept open over a pre-emption; its answer, if one came."""
+        kept, self._kept = self._kept, None
+        if kept is None:
+            return None
+        answer = self.s.votebox.close(kept.id)
+        if answer is not None:
+            log.info("vote: %s (%s) via %s, while recovering", answer.choice, answer.winner,
+                     answer.source)  # fmt: skip
+        return answer
+
     def on_tick(self) -> Status:
+        if self._carried is not None:
+            self.bb.set(ANSWER, self._carried, overwrite=True)
+            self._carried = None
+            return Status.SUCCESS
         q = self._question
         if q is None:
             log.error("ask for vote: no node or pair on the blackboard")
@@ -82,9 +118,13 @@ class AskForVote(Step):
 
     def on_stop(self, new_status: Status) -> None:
         s = self.s
-        if self._question is not None:
-            answer = s.votebox.close(self._question.id)  # idempotent; later answers refused
-            self._question = None
+        q, self._question = self._question, None
+        if q is not None and new_status == Status.INVALID and s.votebox.answer_for(q.id) is None:
+            # pre-empted unanswered (a hazard, or the app stopping): left open, so an answer
+            # given while the robot recovers counts; taken on resuming, or by shutdown()
+            self._kept = q
+        elif q is not None:
+            answer = s.votebox.close(q.id)  # idempotent; later answers refused
             if answer is not None and new_status == Status.INVALID:
                 # answered, but pre-empted (a hazard, the app stopping) before this step
                 # took it: the person's vote stands, and the resumed round goes on to Learn
@@ -94,3 +134,14 @@ class AskForVote(Step):
         s.robot.voice.cancel()
         s.robot.face.show("neutral", 0)
         publish_speech(s.hub, s.clock.now(), text=self.question, speaking=False)
+
+    def shutdown(self) -> None:
+        """The tree is going away: an answer that came for the question kept open over a
+        pre-emption is this round's vote, for :meth:`behaviors.learn.Learn.shutdown` (which
+        py_trees shuts down after this step) to record; none, and the question is closed."""
+        if self.services is None:
+            return
+        answer = self._take_kept()
+        if answer is not None:
+            self.bb.set(ANSWER, answer, overwrite=True)
+            done_steps().add(self.name)

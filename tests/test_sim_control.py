@@ -61,6 +61,21 @@ def test_lifting_a_wheel_and_a_cliff_show_in_the_sensors_and_stop_the_robot():
     assert status["cliffs"] == ["front_right"] and status["wheel_drops"] == []
 
 
+def test_a_hand_on_the_bumper_reads_pressed_in_packet_7_until_let_go():
+    sim, clock, control = robot()  # in the middle of the room: no wall near
+    assert oi.decode_bumps(sensor(sim, 7)[0]).bump_left is False
+    assert control.handle("bump left on", clock.now()) == "ok bump left on"
+    bumps = oi.decode_bumps(sensor(sim, 7)[0])
+    assert bumps.bump_left and not bumps.bump_right
+    clock.advance(1.0)
+    assert oi.decode_bumps(sensor(sim, 7)[0]).bump_left  # held
+    status = json.loads(control.handle("status", clock.now()).removeprefix("ok "))
+    assert status["bumps"] == 2  # bit 1: left
+    assert control.handle("bump left off", clock.now()) == "ok bump left off"
+    assert sensor(sim, 7) == bytes([0])
+    assert control.handle("bump middle on", clock.now()).startswith("error: bump: side must be")
+
+
 def test_status_pause_and_place():
     sim, clock, control = robot()
     answer = control.handle("place 1,2,0.5", clock.now())

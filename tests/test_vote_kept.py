@@ -111,3 +111,58 @@ def test_a_vote_accepted_at_the_deadline_counts(tmp_path):
     (interaction,), votes = _interactions(tmp_path)
     assert (interaction.winner, interaction.source) == (accepted[0].winner, "web")
     assert votes == 1
+
+
+def test_an_answer_given_while_the_robot_recovers_from_a_hand_on_its_bumper_counts(tmp_path):
+    """A person touches the robot while it asks: the guard takes over, and the question stays
+    open meanwhile, so their answer (the web page says "accepted") is the round's vote."""
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        question = _asking(rt)
+        sim = rt.robot.sim.roomba
+        sim.set_bump("left")  # a hand on the bumper
+        rt.step()
+        rt.step()  # the guard has pre-empted the question
+        guard = next(n for n in rt.root.iterate() if n.name == "Safety guard")
+        assert guard.status.name == "RUNNING"
+        sim.set_bump("left", False)
+        answer = rt.votebox.submit(question.id, "second", source="web", now=rt.now)
+        assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=300) == "until"
+        asked_again = rt.votebox.current is not None and rt.votebox.current.id != question.id
+    finally:
+        rt.close()
+    (interaction,), votes = _interactions(tmp_path)
+    assert (interaction.winner, interaction.source) == (answer.winner, "web")
+    assert votes == 1 and not asked_again
+
+
+def test_an_answer_given_during_a_recovery_the_app_stops_in_is_in_the_store(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        question = _asking(rt)
+        rt.robot.sim.roomba.set_bump("right")
+        rt.step()
+        rt.step()
+        answer = rt.votebox.submit(question.id, "first", source="web", now=rt.now)
+    finally:
+        rt.close()  # still recovering: the step never resumed to take the answer
+    (interaction,), votes = _interactions(tmp_path)
+    assert (interaction.winner, interaction.source, votes) == (answer.winner, "web", 1)
+
+
+def test_unanswered_over_a_recovery_the_question_is_asked_again(tmp_path):
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        question = _asking(rt)
+        said = len(rt.robot.voice.said)
+        rt.robot.sim.roomba.set_bump("left")
+        rt.step()
+        rt.step()
+        rt.robot.sim.roomba.set_bump("left", False)
+        assert rt.run(until=lambda r: _tip(r) == "Ask which fitted", seconds=120) == "until"
+        again = rt.votebox.current
+        assert again is not None and again.id != question.id  # a new question, a new deadline
+        ask = next(n for n in rt.root.iterate() if n.name == "Ask which fitted")
+        assert ask.question in [u.text for u in rt.robot.voice.said[said:]]  # said aloud again
+    finally:
+        rt.close()

@@ -7,7 +7,7 @@ naming it, before anything reaches the wire), the sensor packet table (id, size,
 bit decoders for packets 7, 18 and 45, and :class:`StreamParser`, which turns the robot's
 15 ms stream frames out of an arbitrary byte soup (the dock's ASCII text, half frames, noise).
 
-Facts follow the Create 2 OI spec (and the project's DESIGN.md): multi-byte values are
+Facts follow iRobot's Create 2 Open Interface spec: multi-byte values are
 big-endian; Drive Direct sends the **right** wheel first; a stream frame is
 ``[19][N][id][data]...[checksum]`` with ``(19 + N + all bytes + checksum) & 0xFF == 0``.
 """

@@ -5,8 +5,8 @@ One class, :class:`Roomba`, for the real robot (``/dev/ttyUSB0``, ``socket://`` 
 :mod:`app.hardware.protocol_sim`) alike. The port is opened in :meth:`Roomba.open` (or the
 context manager), never in the constructor, so a robot can be described without hardware.
 
-Safety is the driver's job, not its caller's, because the OI has none of it (DESIGN.md: a
-bump does not stop the robot and there is no command timeout):
+Safety is the driver's job, not its caller's, because the OI has none of it (in Safe mode a
+bump does not stop the robot, and there is no command timeout):
 
 * a frame with a bump, cliff or wheel drop stops the wheels from the reader, before any
   caller looks; afterwards forward motion raises :class:`MotionRefused` until the bumper is

@@ -10,6 +10,7 @@ One line, one action; every line gets one answer line, ``ok ...`` or ``error: ..
 ============================  ================================================================
 ``press BUTTON[,BUTTON] [S]``  hold buttons (clean, spot, dock, minute, hour, day, schedule,
                               clock) for S seconds (default 0.3: a person's press), then let go
+``bump SIDE on|off``          press the left or right bumper as a hand would, or let it go
 ``cliff SENSOR on|off``       a cliff under left, front_left, front_right or right, or not
 ``drop WHEEL on|off``         lift the left or right wheel, or put it down
 ``pause S``                   send no sensor data for S seconds (0 ends a pause)
@@ -73,6 +74,10 @@ class SimControl:
     def _act(self, verb: str, args: list[str], now: float) -> str:
         if verb == "press":
             return self._press(args, now)
+        if verb == "bump":
+            side, pressed = _name_and_switch(args, "bump SIDE on|off")
+            self.sim.set_bump(side, pressed)
+            return f"bump {side} {'on' if pressed else 'off'}"
         if verb == "cliff":
             sensor, present = _name_and_switch(args, "cliff SENSOR on|off")
             self.sim.set_cliff(sensor, present)
@@ -98,7 +103,9 @@ class SimControl:
             return f"place {x:g},{y:g},{theta:g}"
         if verb == "status":
             return json.dumps(self.sim.status(), separators=(",", ":"))
-        raise ControlError(f"unknown action {verb!r} (press, cliff, drop, pause, place, status)")
+        raise ControlError(
+            f"unknown action {verb!r} (press, bump, cliff, drop, pause, place, status)"
+        )
 
     def _press(self, args: list[str], now: float) -> str:
         if not 1 <= len(args) <= 2:

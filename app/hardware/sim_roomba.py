@@ -271,6 +271,9 @@ class SimRoomba:
         self._current_ma = -self.IDLE_CURRENT_MA
         self.cliffs: dict[str, bool] = dict.fromkeys(CLIFF_SENSORS, False)
         self.wheel_drops: dict[str, bool] = dict.fromkeys(WHEELS, False)
+        #: A hand on the bumper, per side (:meth:`set_bump`): pressed whatever the walls say.
+        self.pressed: dict[str, bool] = dict.fromkeys(WHEELS, False)
+        self._pressed_bits = 0  # (bit0 right, bit1 left, as packet 7)
         self.buttons = 0
         self._bump_bits = self._compute_bumps()  # bit0 right, bit1 left
         self.songs: dict[int, tuple[tuple[int, int], ...]] = {}
@@ -435,6 +438,22 @@ class SimRoomba:
             self.wheel_drops[wheel] = dropped
             self._safe_mode_check()
 
+    def set_bump(self, side: str, pressed: bool = True) -> None:
+        """Press the bumper on ``side`` ("left"/"right") as a hand would, or let it go.
+
+        It reads pressed until let go, wherever the robot is (a wall's bump comes from the
+        room itself): a person touching the robot while it asks, or a test that wants a bump
+        without working out where a wall is.
+        """
+        if side not in self.pressed:
+            raise ValueError(f"side must be one of {WHEELS}, got {side!r}")
+        with self._lock:
+            self._advance(self.clock.now())
+            self.pressed[side] = pressed
+            self._pressed_bits = (1 if self.pressed["right"] else 0) | (
+                2 if self.pressed["left"] else 0
+            )
+
     def set_buttons(self, bits: int) -> None:
         """Hold buttons down (packet 18 bits) until changed."""
         with self._lock:
@@ -539,7 +558,7 @@ class SimRoomba:
                 "wheels_mm_s": [self._left_cmd, self._right_cmd],
                 "pose": [self._x, self._y, self._theta],
                 "encoders": [left, right],
-                "bumps": self._bump_bits,
+                "bumps": self._bump_bits | self._pressed_bits,
                 "streaming": self._stream_active(),
                 "stream_ids": list(self._stream_ids),
                 "frames_sent": self.frames_sent,
@@ -1007,7 +1026,7 @@ class SimRoomba:
 
     def _bumps_byte(self) -> int:
         drops = (4 if self.wheel_drops["right"] else 0) | (8 if self.wheel_drops["left"] else 0)
-        return self._bump_bits | drops
+        return self._bump_bits | self._pressed_bits | drops
 
     def _light(self) -> tuple[tuple[int, ...], int]:
         """Packets 46..51 and packet 45's bits at the current pose.
@@ -1141,7 +1160,10 @@ class SimRoomba:
         drops = self.wheel_drops
         charge = self.battery_charge_mah
         return (
-            self._bump_bits | (4 if drops["right"] else 0) | (8 if drops["left"] else 0),
+            self._bump_bits
+            | self._pressed_bits
+            | (4 if drops["right"] else 0)
+            | (8 if drops["left"] else 0),
             round(12500 + 3500 * charge / self.battery_capacity_mah),  # as _battery_readings
             round(charge),
             int(self._t < self._song_until),
