@@ -2,8 +2,8 @@
 the blackboard, and :class:`Step`, the lifecycle template the task's behaviours follow.
 
 The lifecycle (py_trees' own, kept strictly here): ``__init__`` takes configuration only, so
-a tree can be built and drawn with no robot; ``setup(services=...)`` hands over the hardware and the model;
-``initialise()`` resets; ``update()`` does one bounded step of work and never waits;
+a tree can be built and drawn with no robot; ``setup(services=...)`` hands over the hardware
+and the model; ``initialise()`` resets; ``update()`` does one bounded step of work and never waits;
 ``terminate()`` cleans up and may run twice (py_trees calls it with SUCCESS, then INVALID).
 
 **Resuming after a safety stop.** The safety guard pre-empts the task (a reactive Selector):
