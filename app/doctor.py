@@ -533,7 +533,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         require_something_measured,
         with_unavailable_stand_ins,
     )
-    from app.memory import map_differences
+    from app.memory import map_differences, weight_differences
     from app.plugins import load_plugins
     from app.sampling import Unavailable
     from app.store import Store, StoreError, resolve_state_dir, store_path
@@ -569,8 +569,8 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
         return Check(
             name,
             False,
-            f"the map's weights are {list(weights)}, the config's {fitted.weights}",
-            "set [attributes.NAME] weight back to the map's, or start a new state directory",
+            "; ".join(weight_differences(dims, weights, fitted.weights)),
+            "set the weight back as it says, or start a new state directory",
         )
     differences = map_differences(stored, expected)  # the grid, learning rate, radius
     if differences:

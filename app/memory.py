@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -308,7 +308,13 @@ def map_differences(stored: ContextMap, expected: ContextMap) -> list[str]:
         out.append(f"grid is {stored.rows}x{stored.cols}, expected {expected.rows}x{expected.cols}")
     if stored.n_behaviors != expected.n_behaviors:
         out.append(f"{stored.n_behaviors} behaviours, expected {expected.n_behaviors}")
-    if stored.weights.shape != expected.weights.shape or not np.array_equal(
+    if stored.attributes == expected.attributes and stored.weights.shape == expected.weights.shape:
+        out.extend(
+            weight_differences(
+                stored.attributes, stored.weights.tolist(), expected.weights.tolist()
+            )
+        )
+    elif stored.weights.shape != expected.weights.shape or not np.array_equal(
         stored.weights, expected.weights
     ):
         out.append(f"weights are {stored.weights.tolist()}, expected {expected.weights.tolist()}")
@@ -316,6 +322,30 @@ def map_differences(stored: ContextMap, expected: ContextMap) -> list[str]:
         out.append(f"learning rate is {stored.learning_rate}, expected {expected.learning_rate}")
     if stored.radius != expected.radius:
         out.append(f"radius is {stored.radius}, expected {expected.radius}")
+    return out
+
+
+def weight_differences(
+    dimensions: Sequence[str], stored: Sequence[float], configured: Sequence[float]
+) -> list[str]:
+    """Each attribute whose weight differs between the stored map and the config, named with
+    the line that puts the map's back (a config edit, or a plugin release with a new default
+    weight, otherwise only showed two lists of numbers).
+
+    ``dimensions`` are the map's (an attribute of several has ``NAME.PART`` ones, one weight).
+    """
+    out: list[str] = []
+    said: set[str] = set()
+    for dim, was, now in zip(dimensions, stored, configured, strict=True):
+        attribute = dim.split(".", 1)[0]
+        if float(was) == float(now) or attribute in said:
+            continue
+        said.add(attribute)
+        out.append(
+            f"{attribute} has weight {float(was):g} in the stored map, {float(now):g} "
+            f"configured (set [attributes.{attribute}] weight = {float(was):g} to go on with "
+            "this map)"
+        )
     return out
 
 
@@ -332,4 +362,4 @@ def _check_label(what: str, value: Any) -> None:
         raise ValueError(f"{what} must be a non-empty string, got {value!r}")
 
 
-__all__ = ["MapMismatchError", "Memory", "map_differences"]
+__all__ = ["MapMismatchError", "Memory", "map_differences", "weight_differences"]

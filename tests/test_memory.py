@@ -224,7 +224,11 @@ def test_a_failed_snapshot_keeps_the_record_and_is_retried(tmp_path, monkeypatch
         ({"attributes": ("tod", "sound", "light")}, "attributes are ['tod', 'sound', 'colour']"),
         ({"rows": 5}, "grid is 10x10, expected 5x10"),
         ({"n_behaviors": 3}, "4 behaviours, expected 3"),
-        ({"weights": [2.0, 1.0, 1.0]}, "weights are [1.0, 1.0, 1.0], expected [2.0, 1.0, 1.0]"),
+        (
+            {"weights": [2.0, 1.0, 1.0]},
+            "tod has weight 1 in the stored map, 2 configured "
+            "(set [attributes.tod] weight = 1 to go on with this map)",
+        ),
     ],
 )
 def test_a_different_configured_map_is_a_clear_error(tmp_path, overrides, problem):
@@ -323,3 +327,16 @@ def test_kill_before_commit_leaves_no_trace(tmp_path):
     # and the app resumes from it
     with open_memory(path) as memory:
         assert memory.map == recovered
+
+
+def test_weight_differences_name_each_attribute_once_with_the_line_that_fits_the_map():
+    from app.memory import weight_differences
+
+    dims = ("time_of_drive", "room_colour.x", "room_colour.y", "humidity")
+    said = weight_differences(dims, [1.0, 0.5, 0.5, 0.5], [1.0, 2.0, 2.0, 0.25])
+    assert said == [
+        "room_colour has weight 0.5 in the stored map, 2 configured "
+        "(set [attributes.room_colour] weight = 0.5 to go on with this map)",
+        "humidity has weight 0.5 in the stored map, 0.25 configured "
+        "(set [attributes.humidity] weight = 0.5 to go on with this map)",
+    ]
