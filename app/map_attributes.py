@@ -100,12 +100,12 @@ class AttributeMismatch:
                 f"([attributes.{name}] enabled = false) to go on with it missing; or start a "
                 "new map in another state directory."
             )
-        for name in self.added:
-            if name in self.changed:
-                continue
-            lines.append(
+        new = [name for name in self.added if name not in self.changed]
+        for name in new:
+            adding = " ".join(f"--attribute {n}" for n in new)  # (all in one: each alone
+            lines.append(  # would give a new directory that lacks the others)
                 f"  - {name} is new: keep what the map learned and add it with "
-                f"`affecta map extend --state {state} --attribute {name} --to NEWDIR`, "
+                f"`affecta map extend --state {state} {adding} --to NEWDIR`, "
                 f"then run with --state NEWDIR; or disable it "
                 f"([attributes.{name}] enabled = false)."
             )
@@ -422,19 +422,25 @@ def insertion_index(stored: Sequence[str], new: Sequence[str], expected: Sequenc
 def extend_store(
     source_dir: str | os.PathLike[str],
     target_dir: str | os.PathLike[str],
-    attribute: Attribute,
+    attribute: Attribute | Sequence[Attribute],
     expected: Sequence[str],
     *,
     config: Config,
     fill: float | None = None,
     seed: int | None = None,
 ) -> ContextMap:
-    """Copy the map in ``source_dir``, extended with ``attribute``, to a new ``target_dir``.
+    """Copy the map in ``source_dir``, extended with ``attribute`` (one, or several at once),
+    to a new ``target_dir``.
 
     ``source_dir`` is only read. ``target_dir`` must not hold a store yet; it gets the
     extended map as its first snapshot, and a run recording where it came from. Returns the
-    extended map.
+    extended map. Each new attribute goes where ``expected`` (the order a run will want) puts
+    it; with a random fill, each gets its own draw from ``seed``.
     """
+    adding = [attribute] if isinstance(attribute, Attribute) else list(attribute)
+    names = [a.name for a in adding]
+    if not adding or len(set(names)) != len(names):
+        raise ValueError(f"extend the map with one or more different attributes, got {names}")
     src, dst = store_path(source_dir), store_path(target_dir)
     if not src.is_file():
         raise StoreError(f"no store in {source_dir}")
@@ -447,25 +453,28 @@ def extend_store(
             raise StoreError(f"the store {src} holds no map yet: nothing to extend")
         cm = store.latest_map()
         measured = dict(store.latest_measured() or {})
-    new_dims = attribute.map_dimensions
-    at = insertion_index(cm.attributes, new_dims, expected)
-    extended = extend_map(cm, new_dims, attribute.weight, fill, index=at, seed=seed)
+    extended = cm
+    for i, a in enumerate(adding):
+        at = insertion_index(extended.attributes, a.map_dimensions, expected)
+        draw = None if seed is None else seed + i
+        extended = extend_map(extended, a.map_dimensions, a.weight, fill, index=at, seed=draw)
     Path(target_dir).mkdir(parents=True, exist_ok=True)
     with Store.open(dst) as out:
         out.start_run(
             mode="extend",
             config={
                 "extended_from": os.fspath(Path(source_dir).resolve()),
-                "attribute": attribute.name,
+                "attribute": ", ".join(names),
+                "attributes": names,
                 "fill": fill,
                 "config": config_to_dict(config),
-                # how the kept dimensions were measured, and the new one will be: the next run
-                # checks its bounds against these, as it would in the old directory
-                "measured": {**measured, **measured_record([attribute], None)},
+                # how the kept dimensions were measured, and the new ones will be: the next run
+                # checks their bounds against these, as it would in the old directory
+                "measured": {**measured, **measured_record(adding, None)},
             },
         )
         out.add_snapshot(extended)
-    log.info("extended the map of %s with %s into %s", source_dir, attribute.name, target_dir)
+    log.info("extended the map of %s with %s into %s", source_dir, ", ".join(names), target_dir)
     return extended
 
 

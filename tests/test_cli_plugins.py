@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import textwrap
 
+import pytest
+
 from app.cli import main
 from app.clock import VirtualClock
 from app.config import load_config
@@ -141,6 +143,45 @@ def test_map_extend_adds_a_newly_enabled_attribute_into_a_new_state_dir(tmp_path
         )
         assert memory.map.best_behavior((2, 3)) == 2  # the vote survived the extension
         assert (memory.map.vectors[:, :, 0] == 0.5).all()
+        memory.close()
+
+
+def test_map_extend_adds_two_new_attributes_at_once_as_the_refusal_says(tmp_path, capsys):
+    """Two attributes new since the map learned: the advice is one command with both (each
+    alone would give a directory that still lacks the other), and that command works."""
+    before = write_config(
+        tmp_path,
+        "[map]\nseed = 1\n[attributes.audio_level]\nenabled = false\n"
+        "[attributes.room_colour]\nenabled = false\n",
+    )
+    start_state(tmp_path / "old", before)
+    after = tmp_path / "after.toml"
+    after.write_text("[map]\nseed = 1\n")
+    config = load_config(after)
+    plugins = load_plugins(config)
+    with (
+        Store.open(tmp_path / "old" / DB_NAME, readonly=True, create=False) as store,
+        pytest.raises(ValueError) as refused,
+    ):
+        check_stored_map(store, plugins, tmp_path / "old")
+    both = "--attribute audio_level --attribute room_colour"
+    assert f"affecta map extend --state {tmp_path / 'old'} {both} --to NEWDIR" in str(refused.value)
+
+    argv = ["map", "extend", "--state", str(tmp_path / "old"), *both.split()]
+    argv += ["--to", str(tmp_path / "new"), "--config", str(after), "--seed", "3"]
+    assert main(argv) == 0
+    assert "with audio_level, room_colour" in capsys.readouterr().out
+    with Store.open(tmp_path / "new" / DB_NAME) as store:
+        check_stored_map(store, plugins, tmp_path / "new")  # the new map is the config's
+        run = store.start_run(mode="sim", config={})
+        memory = Memory.open(
+            store,
+            new_map_factory=new_map_factory(config, plugins),
+            run_id=run,
+            clock=VirtualClock(),
+        )
+        assert memory.map.attributes == plugins.dimensions
+        assert memory.map.best_behavior((2, 3)) == 2  # the vote survived the extension
         memory.close()
 
 

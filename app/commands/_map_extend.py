@@ -28,7 +28,8 @@ def register_extend(actions: argparse._SubParsersAction) -> None:
         "--attribute",
         metavar="NAME",
         required=True,
-        help="the attribute to add (see affecta plugins)",
+        action="append",
+        help="an attribute to add (see affecta plugins); repeat it to add several at once",
     )
     extend.add_argument(
         "--to", metavar="NEWDIR", required=True, help="a new state directory for the extended map"
@@ -50,17 +51,19 @@ def _extend(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     # (a section for an attribute nobody provides is judged against the map, as a run does)
     plugins, layout = plugins_for_state(config, args.state)
-    attribute = plugins.attributes.get(args.attribute)
-    if attribute is None:
-        available = ", ".join(plugins.attributes) or "(none)"
-        raise UserError(
-            f"no plugin provides an attribute {args.attribute!r}; available: {available}"
-        )
-    if not attribute.enabled:
-        raise UserError(
-            f"{args.attribute} is disabled in the config; enable it "
-            f"([attributes.{args.attribute}] enabled = true) before adding it to the map"
-        )
+    names = list(dict.fromkeys(args.attribute))  # (a name given twice is added once)
+    attributes = []
+    for name in names:
+        attribute = plugins.attributes.get(name)
+        if attribute is None:
+            available = ", ".join(plugins.attributes) or "(none)"
+            raise UserError(f"no plugin provides an attribute {name!r}; available: {available}")
+        if not attribute.enabled:
+            raise UserError(
+                f"{name} is disabled in the config; enable it "
+                f"([attributes.{name}] enabled = true) before adding it to the map"
+            )
+        attributes.append(attribute)
     if args.fill is not None and not 0 <= args.fill <= 1:
         raise UserError(f"--fill must be in [0, 1], got {args.fill}")
     try:
@@ -71,7 +74,7 @@ def _extend(args: argparse.Namespace) -> int:
         extended = extend_store(
             source,
             args.to,
-            attribute,
+            attributes,
             expected,
             config=config,
             fill=args.fill,
@@ -80,7 +83,7 @@ def _extend(args: argparse.Namespace) -> int:
     except (StoreError, ValueError) as exc:
         raise UserError(str(exc)) from None
     print(
-        f"extended the map of {source} with {attribute.name} "
+        f"extended the map of {source} with {', '.join(names)} "
         f"(now {', '.join(extended.attributes)}) into {args.to}; run with --state {args.to}"
     )
     return 0
