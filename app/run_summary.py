@@ -50,6 +50,16 @@ def best_per_room(counts: list[VoteCount]) -> list[RoomBest]:
     return out
 
 
+def missing_in_store(by_run: dict[int, tuple[int, dict[str, int]]]) -> dict[str, int]:
+    """Per dimension, how many of the store's measurements lack it, from
+    :meth:`app.store.Store.missing_by_run` (only dimensions some lack)."""
+    missing: dict[str, int] = {}
+    for _, per_dim in by_run.values():
+        for dim, n in per_dim.items():
+            missing[dim] = missing.get(dim, 0) + n
+    return dict(sorted(missing.items()))
+
+
 def missing_readings(measurements: list[Any]) -> dict[str, int]:
     """Per map dimension, how many of ``measurements`` lack its reading (only those that do):
     an attribute missing in every sample is otherwise only in the log's error lines."""
@@ -80,8 +90,14 @@ def _summarise(store: Store, run_id: int | None) -> dict[str, Any]:
         ),
         None,
     )
+    by_run = store.missing_by_run()
+    last = max(by_run, default=None)
     return {
         "extended_from": extended_from,
+        "missing": missing_in_store(by_run),
+        "last_measuring_run": None
+        if last is None
+        else {"id": last, "measurements": by_run[last][0], "missing": by_run[last][1]},
         "runs": totals.runs,
         "measurements": totals.measurements,
         "interactions": totals.interactions,
@@ -140,6 +156,14 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
     )
     if data.get("interrupted"):
         lines.append(_interrupted_line(data["interrupted"], data["interactions"], "store: "))
+    last = data.get("last_measuring_run") or {}
+    for dim, count in (data.get("missing") or {}).items():
+        in_last = last.get("missing", {}).get(dim, 0)
+        lines.append(
+            f"store: {dim} missing in {count} of {data['measurements']} measurements; "
+            f"{in_last} of {last.get('measurements', 0)} in the last run that measured "
+            f"(run {last.get('id')}); the log says why"
+        )
     if data.get("extended_from"):
         old = data["extended_from"]
         lines.append(

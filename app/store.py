@@ -972,6 +972,20 @@ class Store:
         with self._decoding("the vote counts"):
             return [VoteCount(r[0], _integer(r[1]), r[2], r[3], int(r[4] or 0)) for r in rows]
 
+    def missing_by_run(self) -> dict[int, tuple[int, dict[str, int]]]:
+        """Per run that measured: its measurements, and per dimension how many of them lack
+        that reading (only dimensions some lack). A plugin that broke on a robot running as
+        a service is otherwise only in the log."""
+        measured = self._query("SELECT run_id, COUNT(*) FROM measurements GROUP BY run_id")
+        out: dict[int, tuple[int, dict[str, int]]] = {int(run): (int(n), {}) for run, n in measured}
+        rows = self._query(
+            "SELECT m.run_id, j.key, COUNT(*) FROM measurements AS m, json_each(m.raw) AS j "
+            "WHERE j.type = 'null' GROUP BY m.run_id, j.key ORDER BY m.run_id, j.key"
+        )
+        for run, dim, n in rows:
+            out[int(run)][1][str(dim)] = int(n)
+        return out
+
     def totals(self) -> Totals:
         interrupted = (
             "(SELECT COUNT(*) FROM interactions WHERE interrupted > 0)"

@@ -327,3 +327,39 @@ def test_a_report_reads_one_moment_of_a_store_a_robot_writes_to(state, tmp_path,
     assert sum(r["interactions"] for r in s["rooms"].values()) <= s["interactions"]
     with Store.open(store_path(copy), create=False, readonly=True) as store:
         assert store.totals().interactions == before.interactions + 1  # it did come
+
+
+def test_status_and_report_say_when_an_attribute_went_missing(state, tmp_path, capsys):
+    """A plugin that broke on a robot running as a service is otherwise only in its log."""
+    import shutil
+    import sqlite3
+
+    copy = tmp_path / "broken"
+    shutil.copytree(state, copy)
+    with sqlite3.connect(store_path(copy)) as db:
+        last_run = db.execute("SELECT MAX(run_id) FROM measurements").fetchone()[0]
+        db.execute(  # the last run's plugin broke: its readings went missing
+            "UPDATE measurements SET raw = json_set(raw, '$.time_of_drive', json('null')) "
+            "WHERE run_id = ?",
+            (last_run,),
+        )
+        (total,) = db.execute("SELECT COUNT(*) FROM measurements").fetchone()
+        (lost,) = db.execute(
+            "SELECT COUNT(*) FROM measurements WHERE run_id = ?", (last_run,)
+        ).fetchone()
+    db.close()
+    assert 0 < lost < total
+    assert main(["status", "--state", str(copy)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        f"store: time_of_drive missing in {lost} of {total} measurements; {lost} of {lost} in "
+        f"the last run that measured (run {last_run})"
+    ) in out
+    assert main(["report", "--state", str(copy), "--out", str(tmp_path / "out")]) == 0
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["missing"] == {"time_of_drive": lost}
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert f"time_of_drive is missing in {lost} of {total} measurements" in text
+    # and a store with nothing missing says nothing of it
+    assert main(["status", "--state", str(state)]) == 0
+    assert "missing" not in capsys.readouterr().out

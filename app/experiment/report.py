@@ -36,7 +36,7 @@ from app.experiment.summary import (
     rooms_in,
 )
 from app.learning import BestRule, Strategy
-from app.run_summary import room_label
+from app.run_summary import missing_in_store, room_label
 from app.stats import binomial_test, binomial_test_normal
 from app.store import Store, store_path
 
@@ -492,6 +492,7 @@ def write_store_report(
                 store, stage, training_rooms=trained, labels=labels, best_rule=best_rule
             )
             totals = store.totals()
+            missing = missing_in_store(store.missing_by_run())
         summary: dict[str, Any] = {
             "state_dir": str(state_dir),
             "rooms": {s.room: s.to_json() for s in stats},
@@ -504,6 +505,7 @@ def write_store_report(
             "interactions": totals.interactions,
             "votes": totals.votes,
             "interrupted": totals.interrupted,
+            "missing": missing,
             "figures": written,
         }
         if validation_votes is not None:
@@ -540,6 +542,12 @@ def store_markdown(
             "performance, which was then shown again from its start."
             if summary.get("interrupted")
             else "."
+        ),
+        *(
+            f"\n{dim} is missing in {n} of {summary['measurements']} measurements (its plugin "
+            "failed or had nothing to read; the robot's log says why): the map places those "
+            "by the other attributes."
+            for dim, n in (summary.get("missing") or {}).items()
         ),
         "",
         "## Best and worst behaviour per room",
