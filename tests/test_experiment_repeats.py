@@ -65,6 +65,19 @@ def test_aggregate_counts_findings_with_wilson_intervals_and_means_with_t():
     assert agg["validation_picks"] == {"2": 4}
 
 
+def test_a_mean_interval_is_cut_to_what_the_quantity_can_be():
+    """Three runs' rates far apart: Student's t reaches below 0 and above 1, which no share
+    of observers can be."""
+    runs = {"s": [_summary(i, True, True, True, r) for i, r in enumerate((0.0, 0.0, 0.3))]}
+    for run, preferred in zip(runs["s"], (10, 85, 60), strict=True):
+        run["validation"]["preferred"] = preferred
+    means = aggregate(runs)["s"]["means"]
+    low, high = means["preferred_rate"]["ci95"]
+    assert low == 0.0 and high == 1.0  # both cut: t gave about -0.5 and 1.6
+    assert means["interaction_regret"]["ci95"][0] == 0.0  # a regret is never negative
+    assert 0.0 < means["interaction_regret"]["ci95"][1] < 1.0
+
+
 def test_repeats_run_in_processes_and_resume_from_their_files(tmp_path):
     protocol = TINY
     seen = []
@@ -92,12 +105,22 @@ def test_repeats_run_in_processes_and_resume_from_their_files(tmp_path):
         jobs=2,
         progress=lambda s, d, t: pytest.fail("nothing should run again"),
     )
+    assert all(r.pop("resumed") is True for rs in again.values() for r in rs)  # read back
     assert again == runs
+    assert aggregate(again) == aggregate(runs)
     assert run_file(tmp_path, "paper", 1).stat().st_mtime_ns == stamp
     summary = write_repeats(runs, aggregate(runs), tmp_path, wall_s=1.0, jobs=2)
     text = (tmp_path / "report.md").read_text()
     assert "| finding | paper | uniform |" in text and "all three" in text
+    assert "read back" not in text
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    # a resumed repeat's wall time is not what the repeat costs, and its report says so
+    for rs in runs.values():
+        for r in rs:
+            r["resumed"] = True
+    summary = write_repeats(runs, aggregate(runs), tmp_path, wall_s=0.2, jobs=2)
+    assert (summary["resumed_runs"], summary["total_runs"]) == (4, 4)
+    assert "4 of 4 runs were read back from `runs/`" in (tmp_path / "report.md").read_text()
 
 
 def test_a_cached_run_of_another_protocol_is_run_again(tmp_path):

@@ -65,6 +65,10 @@ MEANS: tuple[tuple[str, str, Callable[[dict[str, Any]], float | None]], ...] = (
 )
 
 
+#: The range every quantity in :data:`MEANS` can take (rates; regrets, which are in [0, 0.5]).
+MEAN_RANGE = (0.0, 1.0)
+
+
 def run_file(out: Path, strategy: str, seed: int) -> Path:
     return out / "runs" / f"{strategy}-{seed}.json"
 
@@ -191,6 +195,7 @@ def run_repeats(
                 raise ValueError(f"{path}: is not a file (a run's summary goes there); remove it")
             cached = _read_cached(path, fields, fingerprint, strategy, seed)
             if cached is not None:
+                cached["resumed"] = True  # (read back, not run: the wall time is not this one's)
                 results[(strategy, seed)] = cached
             else:
                 missing.append(strategy)
@@ -338,7 +343,15 @@ def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
             values = [v for v in (get(s) for s in summaries) if v is not None]
             if len(values) >= 2:
                 mean, lo, hi = mean_ci(values)
-                means[key] = {"label": label, "mean": mean, "ci95": [lo, hi], "n": len(values)}
+                # (Student's t knows no bounds: with few runs it reaches past what a rate
+                # or a regret can be, so the interval is cut to the quantity's own range)
+                low, high = MEAN_RANGE
+                means[key] = {
+                    "label": label,
+                    "mean": mean,
+                    "ci95": [max(lo, low), min(hi, high)],
+                    "n": len(values),
+                }
             elif values:
                 means[key] = {"label": label, "mean": values[0], "ci95": None, "n": 1}
         entry["means"] = means

@@ -376,6 +376,9 @@ def write_repeats(
         "wall_s": wall_s,
         "jobs": jobs,
         "runs_dir": "runs",
+        # runs read back from runs/ (an earlier repeat's), so not in this wall time
+        "resumed_runs": sum(1 for rs in runs.values() for r in rs if r.get("resumed")),
+        "total_runs": sum(len(rs) for rs in runs.values()),
     }
     with staged_report(out, (SUMMARY_FILE, REPORT_FILE)) as stage:
         write_json(stage / SUMMARY_FILE, summary)
@@ -440,7 +443,14 @@ def repeats_markdown(summary: Mapping[str, Any]) -> str:
         "prefers the true best over the robot's validation pick.",
     ]
     if summary.get("wall_s") is not None:
-        lines += ["", f"Wall time: {summary['wall_s']:.0f} s with {summary['jobs']} processes."]
+        wall = f"Wall time: {summary['wall_s']:.0f} s with {summary['jobs']} processes"
+        resumed, total = summary.get("resumed_runs", 0), summary.get("total_runs", 0)
+        if resumed:
+            wall += (
+                f"; {resumed} of {total} runs were read back from `runs/` (an earlier repeat's),"
+                " not run, so this is not what the repeat costs"
+            )
+        lines += ["", wall + "."]
     return "\n".join(lines) + "\n"
 
 
