@@ -86,6 +86,11 @@ def _check_confidence(confidence: float) -> float:
 # Binomial tests
 
 
+#: Largest N the exact binomial test is run for by the commands (about a second and 8 MB of
+#: weights; 10**11 of them would be a MemoryError).
+BINOMIAL_MAX_N = 1_000_000
+
+
 def _binomial_log_weights(n: int, p: float) -> list[float]:
     """log(P(X = i) / P(X = mode)) for i = 0..n, X ~ Binomial(n, p).
 

@@ -33,6 +33,11 @@ def test_other_alternatives_and_null_rate(capsys):
     assert "exact binomial p = 0.000201" in capsys.readouterr().out
 
 
+def test_the_null_rate_is_echoed_as_given_not_rounded_to_one_it_refuses(capsys):
+    assert main(["stats", "binomial", "58", "90", "--p", "0.999999999"]) == 0
+    assert "p0=0.999999999 " in capsys.readouterr().out
+
+
 def test_tiny_p_values_are_not_printed_as_zero(capsys):
     assert main(["stats", "binomial", "90", "90"]) == 0
     out = capsys.readouterr().out

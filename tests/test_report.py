@@ -44,7 +44,7 @@ def test_report_writes_figures_and_tables_from_the_store(state, tmp_path, capsys
     assert "room 6x5: best" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("value", ["58", "91/90", "a/b", "3/0"])
+@pytest.mark.parametrize("value", ["58", "91/90", "a/b", "3/0", "2000000/2000000"])
 def test_a_bad_validation_count_is_refused(state, tmp_path, value, capsys):
     assert (
         main(["report", "--state", str(state), "--out", str(tmp_path), "--validation", value]) == 2

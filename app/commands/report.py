@@ -45,9 +45,13 @@ def parse_validation(text: str) -> tuple[int, int]:
     m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
     if m is None:
         raise UserError(f"--validation must look like K/N (e.g. 58/90), got {text!r}")
+    from app.stats import BINOMIAL_MAX_N
+
     k, n = int(m.group(1)), int(m.group(2))
     if n < 1 or k > n:
         raise UserError(f"--validation: need 0 <= K <= N and N >= 1, got {k}/{n}")
+    if n > BINOMIAL_MAX_N:  # (as affecta stats binomial: the exact test holds N+1 weights)
+        raise UserError(f"--validation: N must be at most {BINOMIAL_MAX_N:,}, got {n:,}")
     return k, n
 
 

@@ -12,7 +12,7 @@ import math
 import sys
 
 from app.cli import UserError
-from app.stats import ALTERNATIVES, binomial_test_log, binomial_test_normal
+from app.stats import ALTERNATIVES, BINOMIAL_MAX_N, binomial_test_log, binomial_test_normal
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,10 +45,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     binomial.set_defaults(handler=_binomial)
 
 
-#: Largest N the exact test is run for (about a second and 8 MB of weights).
-MAX_N = 1_000_000
-
-
 def _format_p(value: float) -> str:
     """``= value``: six decimals like the paper, scientific notation where six decimals would
     show 0, and ``< smallest float`` where the value underflowed to 0."""
@@ -73,8 +69,8 @@ def _binomial(args: argparse.Namespace) -> int:
     k, n, p0 = args.k, args.n, args.p0
     if n < 1:
         raise UserError(f"stats binomial: N must be at least 1, got {n}")
-    if n > MAX_N:  # the exact test holds N+1 weights: 10**11 of them is a MemoryError
-        raise UserError(f"stats binomial: N must be at most {MAX_N:,}, got {n:,}")
+    if n > BINOMIAL_MAX_N:  # the exact test holds N+1 weights
+        raise UserError(f"stats binomial: N must be at most {BINOMIAL_MAX_N:,}, got {n:,}")
     if k < 0:
         raise UserError(f"stats binomial: K must be >= 0, got {k}")
     if k > n:
@@ -83,7 +79,7 @@ def _binomial(args: argparse.Namespace) -> int:
         raise UserError(f"stats binomial: --p must be strictly between 0 and 1, got {p0}")
     exact_log = binomial_test_log(k, n, p0, args.alternative)
     normal = binomial_test_normal(k, n, p0, args.alternative)
-    print(f"k={k} n={n} p0={p0:g} alternative={args.alternative}")
+    print(f"k={k} n={n} p0={p0!r} alternative={args.alternative}")  # (:g said 1 for .9999999)
     print(f"exact binomial p {_format_log_p(exact_log)}")
     print(f"normal approximation (continuity corrected) p {_format_p(normal)}")
     return 0
