@@ -115,6 +115,12 @@ def test_a_quick_report_says_it_is_the_reduced_protocol(quick_out):
     assert "This is the reduced protocol" in text
 
 
+def test_the_report_says_what_is_simulated_and_differs_from_the_papers_study(quick_out):
+    text = " ".join((quick_out / "report.md").read_text().split())
+    assert "validation observers are simulated people" in text
+    assert "none gives the 1-10 ratings" in text and "spans the whole grid" in text
+
+
 def test_the_report_says_what_the_simulated_people_were_made_to_prefer(quick_out):
     from app.sim.people import PreferenceModel
     from app.sim.room import room_from_label

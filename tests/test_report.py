@@ -363,3 +363,19 @@ def test_status_and_report_say_when_an_attribute_went_missing(state, tmp_path, c
     # and a store with nothing missing says nothing of it
     assert main(["status", "--state", str(state)]) == 0
     assert "missing" not in capsys.readouterr().out
+
+
+def test_a_permutation_p_value_is_given_to_its_own_precision_without_degrees_of_freedom():
+    from app.experiment.report import _room_difference_line
+
+    base = {"test": "winners per behaviour, 6x5 against 2x3", "statistic": 5.0912, "dof": 3}
+    permuted = _room_difference_line(
+        {**base, "p_value": 0.1746, "method": "permutation", "resamples": 9999,
+         "significant": False}
+    )  # fmt: skip
+    assert "permutation p = 0.175 (± 0.004: 9,999 random permutations)" in permuted
+    assert "degrees of freedom" not in permuted and "0.174600" not in permuted
+    asymptotic = _room_difference_line(
+        {**base, "p_value": 0.0123, "method": "chi2", "resamples": 0, "significant": True}
+    )
+    assert "chi-square statistic 5.09 on 3 degrees of freedom, p = 0.012300" in asymptotic

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -156,9 +157,18 @@ def _room_difference_line(test: Mapping[str, Any] | None) -> str:
     if test is None:
         return "The two rooms' votes could not be compared (a room without a winner)."
     verdict = "differ" if test["significant"] else "do not differ significantly"
+    head = f"The rooms' votes {verdict} (the paper: a significant difference, p < .05): "
+    resamples = test.get("resamples") or 0
+    if test["method"] == "permutation" and resamples > 0:
+        # a Monte Carlo p-value: given to its own precision, with no degrees of freedom
+        p = test["p_value"]
+        spread = math.sqrt(p * (1 - p) / resamples)
+        return (
+            head + f"{test['test']}, Pearson's chi-square statistic {test['statistic']:.2f}, "
+            f"permutation p = {p:.3f} (± {spread:.3f}: {resamples:,} random permutations)."
+        )
     return (
-        f"The rooms' votes {verdict} (the paper: a significant difference, p < .05): "
-        f"{test['test']}, {test['method']} statistic {test['statistic']:.2f} on {test['dof']} "
+        head + f"{test['test']}, chi-square statistic {test['statistic']:.2f} on {test['dof']} "
         f"degrees of freedom, p = {_p(test['p_value'])}."
     )
 
@@ -274,6 +284,14 @@ def run_markdown(
             if reduced
             else ""
         ),
+        "",
+        "What is simulated, and so differs from the paper's study: the participants and the "
+        "validation observers are simulated people, each making one pairwise choice from a "
+        "preference model tuned to the paper's findings (see *What the simulated people were "
+        "made to prefer* below), and none gives the 1-10 ratings the paper's observers also "
+        "gave; the context map's neighbourhood spans the whole grid (our reading of the "
+        "paper); Figure 2's regions are where the trained map places each room's "
+        "measurements. docs/experiment.md says why for each.",
         "",
         "## Protocol",
         "",

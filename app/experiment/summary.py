@@ -266,6 +266,7 @@ def room_difference(training: Mapping[str, Any]) -> dict[str, Any] | None:
         "dof": result.dof,
         "p_value": result.p_value,
         "method": result.method,
+        "resamples": result.resamples,
         "significant": result.p_value < ALPHA,
     }
 
