@@ -10,6 +10,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
 
+from app.stats import wilson_interval
 from app.store import Store, VoteCount
 
 
@@ -22,6 +23,9 @@ class RoomBest:
     fitness: float
     votes: int
     total_votes: int
+    #: Wilson 95% interval of the fitness: with a few votes a room's "best" is often not
+    #: told apart from the next (64% of 14 votes is 39-84%).
+    ci95: tuple[float, float] = (0.0, 1.0)
 
 
 #: The room of measurements and interactions the store has no room for (``affecta run``
@@ -46,7 +50,8 @@ def best_per_room(counts: list[VoteCount]) -> list[RoomBest]:
             continue
         best = min(voted, key=lambda r: (-(r.wins / r.votes), -r.votes, r.behavior))
         total = sum(r.votes for r in rows) // 2  # each vote involves two behaviours
-        out.append(RoomBest(room, best.behavior, best.wins / best.votes, best.votes, total))
+        ci = wilson_interval(best.wins, best.votes)
+        out.append(RoomBest(room, best.behavior, best.wins / best.votes, best.votes, total, ci))
     return out
 
 
@@ -174,9 +179,11 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
         lines.append("best behaviour per room: no votes yet")
     for b in data["best"]:
         name = labels.get(b["behavior"], str(b["behavior"]))
+        low, high = b.get("ci95") or (0.0, 1.0)
         lines.append(
             f"room {b['room']}: best behaviour {name} "
-            f"({b['fitness']:.0%} of its {b['votes']} votes; {b['total_votes']} votes in the room)"
+            f"({b['fitness']:.0%} of its {b['votes']} votes, 95% CI {low:.0%}-{high:.0%}; "
+            f"{b['total_votes']} votes in the room)"
         )
     return "\n".join(lines)
 

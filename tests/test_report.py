@@ -379,3 +379,21 @@ def test_a_permutation_p_value_is_given_to_its_own_precision_without_degrees_of_
         {**base, "p_value": 0.0123, "method": "chi2", "resamples": 0, "significant": True}
     )
     assert "chi-square statistic 5.09 on 3 degrees of freedom, p = 0.012300" in asymptotic
+
+
+def test_status_gives_the_best_behaviours_interval_from_its_votes(state, capsys):
+    import re
+
+    from app.stats import wilson_interval
+
+    assert main(["status", "--state", str(state)]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("room 6x5: best behaviour"))
+    found = re.search(r"best behaviour (\d+) .*of its (\d+) votes, 95% CI (\d+)%-(\d+)%", line)
+    assert found is not None, line
+    behaviour, votes = int(found[1]), int(found[2])
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        (count,) = [c for c in store.vote_counts() if c.room == "6x5" and c.behavior == behaviour]
+    assert count.votes == votes
+    low, high = wilson_interval(count.wins, count.votes)
+    assert (int(found[3]), int(found[4])) == (round(100 * low), round(100 * high))
