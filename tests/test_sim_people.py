@@ -25,6 +25,21 @@ def test_paper_rooms_favour_what_the_paper_found():
     assert fit_small[3] == pytest.approx(0.273, abs=0.1)
 
 
+def test_the_population_average_is_the_integral_over_peoples_offsets():
+    """win_matrix against the same integral done another way: a trapezoid over a fine grid
+    of offsets weighted by their normal density, in the paper's three rooms."""
+    model = PreferenceModel()
+    sd = model.person_sd
+    xs = np.linspace(-10 * sd, 10 * sd, 1001)
+    density = np.exp(-(xs**2) / (2 * sd * sd)) / (sd * np.sqrt(2 * np.pi))
+    for area in (6.0, 16.0, 30.0):
+        expected = np.full((4, 4), 0.5)
+        for a, b in itertools.permutations(range(4), 2):
+            p = np.array([model.win_probability(area, a, b, x) for x in xs])
+            expected[a, b] = np.trapezoid(p * density, xs)
+        assert np.abs(model.win_matrix(area) - expected).max() < 1e-6, area
+
+
 def test_preferred_intensity_grows_with_room_size():
     model = PreferenceModel()
     ideals = [model.ideal_intensity(a) for a in (4, 6, 12, 16, 30, 60)]

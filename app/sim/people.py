@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 N_BEHAVIORS = 4
+#: Gauss-Hermite nodes for the population average of :meth:`PreferenceModel.win_matrix`.
+QUADRATURE_NODES = 64
 
 
 @dataclass(frozen=True)
@@ -64,16 +66,25 @@ class PreferenceModel:
         p = 1.0 / (1.0 + math.exp(u[b] - u[a]))
         return self.lapse / 2 + (1 - self.lapse) * p
 
-    def win_matrix(self, area_m2: float, samples: int = 4000, seed: int = 0) -> np.ndarray:
-        """P(row beats column) averaged over the population of people (diagonal 0.5)."""
-        rng = np.random.default_rng(seed)
-        offsets = rng.normal(0.0, self.person_sd, samples) if self.person_sd > 0 else np.zeros(1)
+    def win_matrix(self, area_m2: float, nodes: int = QUADRATURE_NODES) -> np.ndarray:
+        """P(row beats column) averaged over the population of people (diagonal 0.5).
+
+        The average over people's offsets, normal with sd ``person_sd``, is computed by
+        Gauss-Hermite quadrature: exact to about 1e-12 for this smooth integrand, where the
+        Monte Carlo mean of 4000 draws it replaced was off in the third decimal (a
+        validation pick's regret of .0436 for .0448), though quoted to four.
+        """
+        if self.person_sd > 0:
+            x, w = np.polynomial.hermite.hermgauss(nodes)
+            offsets, weights = math.sqrt(2.0) * self.person_sd * x, w / math.sqrt(math.pi)
+        else:
+            offsets, weights = np.zeros(1), np.ones(1)
         ideal = self.ideal_intensity(area_m2) + offsets[:, None]
         b = np.arange(self.n_behaviors, dtype=np.float64)
         u = -self.sharpness * (b[None, :] - ideal) ** 2  # (people, behaviours)
         diff = u[:, :, None] - u[:, None, :]
         p = self.lapse / 2 + (1 - self.lapse) / (1 + np.exp(-diff))
-        out: np.ndarray = p.mean(axis=0)
+        out: np.ndarray = np.tensordot(weights, p, axes=1)
         np.fill_diagonal(out, 0.5)
         return out
 
