@@ -285,7 +285,9 @@ class Runtime:
     refused until the first is closed (:func:`_refuse_a_second`).
     """
 
-    #: The runtime open in this process, if any (weakly: one dropped unclosed does not count).
+    #: The runtime open in this process, if any; weakly held, so one dropped unclosed stops
+    #: counting once the garbage collector has taken it (a runtime is in reference cycles,
+    #: so that is at the next collection, not at once): close it.
     _open: ClassVar[weakref.ref[Runtime] | None] = None
 
     def __init__(
@@ -333,7 +335,6 @@ class Runtime:
         # systemd's watchdog runs in real time even when the robot is simulated
         self._watchdog = systemd.WatchdogFeeder(MonotonicClock())
         init_blackboard()
-        Runtime._open = weakref.ref(self)
         self.tree = py_trees.trees.BehaviourTree(root)
         self.tree.setup(services=services)
         self._recorder = _TransitionRecorder(
@@ -350,6 +351,7 @@ class Runtime:
         face = self.robot.face
         if not isinstance(face, WebFace):  # the web face publishes its own events
             self._face_unsubscribe = face.subscribe(self._on_face)
+        Runtime._open = weakref.ref(self)  # (last: a runtime that failed to build is not open)
 
     # ---- building ----------------------------------------------------------------------
 

@@ -505,3 +505,18 @@ def test_open_runtime_seeds_a_given_config_too(tmp_path):
         finally:
             rt.close()
     assert not np.array_equal(firsts[0], firsts[1])  # the maps differ with the seed
+
+
+def test_a_runtime_that_failed_to_open_does_not_block_the_next(tmp_path, monkeypatch):
+    from behaviors.learn import Learn
+
+    def broken(self, services):
+        raise OSError("the store's disk is gone")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(Learn, "acquire", broken)
+        with pytest.raises(OSError) as failed:
+            open_runtime(tmp_path / "a", "train", seed=5)
+    assert failed.value is not None  # (held: the half-built runtime is still referenced)
+    rt = open_runtime(tmp_path / "b", "train", seed=5)
+    rt.close()

@@ -168,12 +168,13 @@ def run_in_process(
         with _extra_plugins(harness.extra_plugins):
             rt = Runtime.open(config, "train", state_dir=state_dir, world=world)
         harness.runtime = rt
-        _seed_samplers(rt, seed)
-        run_id = rt.memory.run_id
-        ledger.attach(rt.memory)
-        world.add_people(config.sim.people)
-        active: list[Injection] = []
-        try:
+        try:  # (from here on: a failure must still close the runtime, or the next piece's
+            # open is refused while this one is open in the process)
+            _seed_samplers(rt, seed)
+            run_id = rt.memory.run_id
+            ledger.attach(rt.memory)
+            world.add_people(config.sim.people)
+            active: list[Injection] = []
             while rt.now < sim_s - EPS:
                 rt.step()
                 now = rt.now
