@@ -9,8 +9,9 @@ wall left whatever came next, a performance above all, to drive its first move i
 safety guard broke off the show, and the person watched it again from the start.) A run
 that meets nothing within the time limit counts as the limit: a room too big to cross is a
 very big room, not a failed measurement. A run during which the sensors go quiet (the driver
-then stops the wheels) is not timed, since the clock ran on while the robot stood; a new run
-starts where it stopped. A run that cannot start (the driver refuses to move
+then stops the wheels) is not timed, since the clock ran on while the robot stood; the robot
+turns a random way, as for a sample's first run, and drives a new one (going on along the same
+heading would time only the rest of the way). A run that cannot start (the driver refuses to move
 forward, e.g. still against the wall) is retried after backing off; too many of those, or a
 cliff or wheel drop, and the sample fails (the app marks the attribute missing). A cliff or
 wheel drop while backing off after the last run ends the sample with its three runs: they
@@ -192,9 +193,11 @@ class TimeOfDrive:
         elif refused == "stale" and self._drove:
             # the sensors went quiet mid-run and the driver stopped the wheels: the clock ran
             # on while the robot stood (or, with the link down, drove on unseen), so this run
-            # is not timed; a new one starts from here once the sensors are back
+            # is not timed. Nor is the rest of its way: a run from here on the same heading
+            # would time only the part left to the wall, shorter than any whole run. A fresh
+            # random turn, as a sample's first run has, then a new run
             log.info("time_of_drive: the sensors went quiet during a run; it is not timed")
-            self._begin_drive(now)
+            self._begin_turn(self._rng.uniform(-180.0, 180.0))
         elif refused == "stale":
             self._drive_from = now  # not moving yet: waiting for the sensors is not driving
         elif refused is None:

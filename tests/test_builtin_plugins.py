@@ -102,33 +102,39 @@ def test_a_run_that_meets_something_before_a_wheel_turns_is_retried_not_timed():
 
 def test_a_run_during_which_the_sensors_go_quiet_is_not_timed():
     """A 0.4 s stall of the sensor stream mid-run: the driver stops the wheels, the clock runs
-    on. That run is not timed (its standing time once counted as driving); a new run goes on
-    from where the robot stopped, so the reading is the rest of the way to the same wall."""
+    on. That run is not timed (its standing time once counted as driving), and neither is the
+    rest of its way: every timed run is one whole drive, its time the ticks it drove."""
     tick_s = 0.05
+    sampler = TimeOfDrive(seed=3)
+    forward: dict[int, int] = {}  # attempt -> ticks the wheels drove forward in it
+    timed: list[int] = []  # the attempt each timed run was
+    stalled = False
+    turned_before_the_next = False  # not on along the stalled run's heading
 
-    def sample(stall_s: float) -> tuple[list[float], int]:
-        sampler = TimeOfDrive(seed=3)
-        first_attempt_forward = 0
+    def on_tick(robot):
+        nonlocal stalled, turned_before_the_next
+        left, right = robot.sim.roomba.wheel_velocities
+        attempt = sampler._attempts
+        if stalled and attempt == 1 and sampler._phase == "turn":
+            turned_before_the_next = True
+        if sampler._phase == "drive" and left == right > 0:
+            forward[attempt] = forward.get(attempt, 0) + 1
+            if not stalled and forward[attempt] == 3:
+                robot.sim.roomba.pause_stream(0.4)
+                stalled = True
+        while len(timed) < len(sampler.times):
+            timed.append(attempt)
 
-        def on_tick(robot):
-            nonlocal first_attempt_forward
-            left, right = robot.sim.roomba.wheel_velocities
-            if sampler._phase == "drive" and sampler._attempts == 1 and left == right > 0:
-                first_attempt_forward += 1
-                if stall_s and first_attempt_forward == 3:
-                    robot.sim.roomba.pause_stream(stall_s)
-
-        with simulated_robot("6x5", seed=3) as robot:
-            measure([sampler], robot=robot, tick_s=tick_s, on_tick=on_tick)
-        return sampler.times, first_attempt_forward
-
-    clean, _ = sample(0.0)
-    stalled, driven_before = sample(0.4)
-    assert len(stalled) == 3
-    assert 3 <= driven_before < clean[0] / tick_s / 2  # the stall voided the first run early
-    # the timed run is the way left after what was driven before the stall, to a tick
-    assert stalled[0] == pytest.approx(clean[0] - driven_before * tick_s, abs=tick_s + 1e-9)
-    assert stalled[1:] == pytest.approx(clean[1:])  # the same wall met: the rest as before
+    with simulated_robot("6x5", seed=3) as robot:
+        measure([sampler], robot=robot, tick_s=tick_s, on_tick=on_tick)
+    assert stalled and len(sampler.times) == 3
+    assert 1 not in timed  # the stalled first attempt was not timed
+    # and the next is a whole run of its own: going on along the same heading would time
+    # only the rest of the way to the wall
+    assert turned_before_the_next
+    for attempt, seconds in zip(timed, sampler.times, strict=True):
+        # a whole run: sent forward on one tick, met the wall after its forward ticks
+        assert seconds == pytest.approx((forward[attempt] + 1) * tick_s), (attempt, forward)
 
 
 def test_a_sample_leaves_the_robot_with_room_ahead_for_a_performance():
