@@ -566,26 +566,24 @@ class Store:
         took until the transaction ends. Without it every query sees the store as it is then
         (autocommit), so a report or ``status`` of a running robot's store mixed counts from
         before and after a vote: a room's votes one fewer than the total of a store with one
-        room. Inside a write transaction or another snapshot it adds nothing. For one thread's
-        reads: another thread's write on this connection would wait for it to end.
+        room. Inside a write transaction or another snapshot it adds nothing. The connection
+        is this thread's meanwhile: another thread's write on it waits for the snapshot to end
+        (a write on another connection, a robot's, goes on as ever).
         """
         with self._lock:
             if self._closed:
                 raise StoreError(f"{self._path}: the store is closed")
             if self._conn.in_transaction:
-                nested = True
-            else:
-                nested = False
-                with self._errors("cannot start a read transaction"):
-                    self._conn.execute("BEGIN DEFERRED")
-        try:
-            yield
-        finally:
-            if not nested:
-                with self._lock:
-                    if self._conn.in_transaction:
-                        with suppress(sqlite3.Error):
-                            self._conn.execute("COMMIT")
+                yield
+                return
+            with self._errors("cannot start a read transaction"):
+                self._conn.execute("BEGIN DEFERRED")
+            try:
+                yield
+            finally:
+                if self._conn.in_transaction:
+                    with suppress(sqlite3.Error):
+                        self._conn.execute("COMMIT")
 
     def _check_writable(self) -> None:
         if self._closed:
@@ -978,9 +976,10 @@ class Store:
         a service is otherwise only in the log."""
         measured = self._query("SELECT run_id, COUNT(*) FROM measurements GROUP BY run_id")
         out: dict[int, tuple[int, dict[str, int]]] = {int(run): (int(n), {}) for run, n in measured}
-        rows = self._query(
+        rows = self._query(  # (a damaged raw column is not this count's to report)
             "SELECT m.run_id, j.key, COUNT(*) FROM measurements AS m, json_each(m.raw) AS j "
-            "WHERE j.type = 'null' GROUP BY m.run_id, j.key ORDER BY m.run_id, j.key"
+            "WHERE json_valid(m.raw) AND json_type(m.raw) = 'object' AND j.type = 'null' "
+            "GROUP BY m.run_id, j.key ORDER BY m.run_id, j.key"
         )
         for run, dim, n in rows:
             out[int(run)][1][str(dim)] = int(n)

@@ -617,3 +617,46 @@ def test_a_snapshot_sees_one_moment_while_another_connection_writes(tmp_path):
             with reader.snapshot():  # nested: the same moment
                 assert reader.totals().interactions == before
         assert reader.totals().interactions == before + 1  # after it: the store as it is now
+
+
+def test_another_threads_write_on_the_connection_waits_for_a_snapshot(tmp_path):
+    import threading
+
+    path = filled_store_file(tmp_path / DB_NAME, rows=2)
+    with Store.open(path, create=False) as store:
+        inside, release, wrote = threading.Event(), threading.Event(), threading.Event()
+
+        def reader():
+            with store.snapshot():
+                store.totals()
+                inside.set()
+                release.wait(5)
+
+        thread = threading.Thread(target=reader)
+        thread.start()
+        assert inside.wait(5)
+
+        def writer():
+            with store.transaction():
+                store.add_update_event(np.zeros(3))
+            wrote.set()
+
+        other = threading.Thread(target=writer)
+        other.start()
+        assert not wrote.wait(0.3)  # waiting, not failing with "cannot be nested"
+        release.set()
+        thread.join(5)
+        other.join(5)
+        assert wrote.is_set()
+
+
+def test_missing_counts_pass_over_a_damaged_raw_column(tmp_path):
+    path = filled_store_file(tmp_path / DB_NAME, rows=4)
+    with sqlite3.connect(path) as db:
+        ids = [r[0] for r in db.execute("SELECT id FROM measurements ORDER BY id")]
+        db.execute("""UPDATE measurements SET raw = '{"tod": null}' WHERE id = ?""", (ids[0],))
+        db.execute("UPDATE measurements SET raw = '{tod' WHERE id = ?", (ids[1],))
+        db.execute("UPDATE measurements SET raw = 'null' WHERE id = ?", (ids[2],))
+    db.close()
+    with Store.open(path, create=False, readonly=True) as store:
+        assert store.missing_by_run() == {1: (4, {"tod": 1})}
