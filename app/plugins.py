@@ -198,7 +198,7 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
             c.obj = importlib.import_module(module)
         except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
             log.debug("plugin %s: importing %s failed", name, module, exc_info=True)
-            c.error = f"cannot import {module}: {_raised(exc)}"
+            c.error = f"cannot import {module}: {_raised(exc, module)}"
         out.append(c)
     return out
 
@@ -206,12 +206,13 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
 def _entry_point_candidates() -> list[_Candidate]:
     """Every ``affecta`` entry point, imported; a plugin name two distributions claim is
     refused for both, unimported (see :func:`_claimed_twice`)."""
-    seen: set[tuple[str, str]] = set()
+    seen: set[tuple[str, str, str]] = set()
     found = []
     for ep in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-        if (ep.name, ep.value) in seen:  # the same distribution found twice on sys.path
+        key = (ep.name, ep.value, _distribution_name(ep))
+        if key in seen:  # the same distribution found twice on sys.path
             continue
-        seen.add((ep.name, ep.value))
+        seen.add(key)
         found.append(ep)
     claimed_twice = _claimed_twice(found)
     out = []
@@ -262,18 +263,33 @@ def _import_entry_point(ep: metadata.EntryPoint) -> tuple[Any, str | None]:
     """The entry point's object, or None and why it could not be imported."""
     log.debug("plugin %s: importing %s", ep.name, ep.value)
     try:
-        return ep.load(), None
+        with _loading(f"plugin {ep.name} ({_distribution_name(ep)}): importing {ep.value}"):
+            return ep.load(), None
     except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
         log.debug("plugin %s: importing %s failed", ep.name, ep.value, exc_info=True)
-        return None, f"cannot import {ep.value}: {_raised(exc)}"
+        return None, f"cannot import {ep.value}: {_raised(exc, ep.module)}"
 
 
-def _raised(exc: BaseException) -> str:
-    """``Type: message (at file:line)``: the line the plugin's own code raised at, so its
-    author need not rerun with ``-vv`` (which logs the whole traceback) to find it."""
+def _raised(exc: BaseException, module: str | None = None) -> str:
+    """``Type: message (at file:line)``: the line of the plugin's own code that raised, so its
+    author need not rerun with ``-vv`` (which logs the whole traceback) to find it.
+
+    That is the innermost frame in the plugin's package (``module``'s top level), not in a
+    library it called (``json.loads`` of a bad file raises in json's decoder); without one,
+    the innermost frame.
+    """
     frames = traceback.extract_tb(exc.__traceback__)
-    where = f" (at {frames[-1].filename}:{frames[-1].lineno})" if frames else ""
+    ours = [f for f in frames if module and _in_package(f.filename, module)]
+    frame = ours[-1] if ours else frames[-1] if frames else None
+    where = f" (at {frame.filename}:{frame.lineno})" if frame is not None else ""
     return f"{type(exc).__name__}: {exc}{where}"
+
+
+def _in_package(filename: str, module: str) -> bool:
+    """Whether ``filename`` is the top-level package (or module) of ``module``'s source."""
+    top = module.split(".", 1)[0]
+    parts = os.path.normpath(filename).split(os.sep)
+    return top in parts[:-1] or os.path.splitext(parts[-1])[0] == top
 
 
 def _code_candidates(extra: Iterable[tuple[str, Any]]) -> list[_Candidate]:
@@ -309,8 +325,7 @@ def load_plugins(
     with _loading("the built-in plugins"):
         candidates = _builtin_candidates(builtins)
     if autoload:
-        with _loading("the installed plugins' modules (entry points)"):
-            candidates += _entry_point_candidates()
+        candidates += _entry_point_candidates()  # (each import names itself if interrupted)
     candidates += _code_candidates(extra)
 
     pm = make_manager()
@@ -383,7 +398,8 @@ def _register(
             raise ConfigError(config.source, where, f"plugin {c.name}: {exc}") from None
         except (Exception, SystemExit) as exc:  # (a hook's sys.exit() is its error too)
             log.debug("plugin %s: affecta_attributes() raised", c.name, exc_info=True)
-            errors.append(f"affecta_attributes() raised {_raised(exc)}")
+            home = getattr(impl.function, "__module__", None) or c.module
+            errors.append(f"affecta_attributes() raised {_raised(exc, home)}")
             continue
         if result is None:  # (a forgotten return: it would silently offer nothing)
             errors.append(

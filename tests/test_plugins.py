@@ -481,6 +481,28 @@ def test_a_plugin_error_names_the_line_that_raised(site, caplog):
     assert "Traceback" in caplog.text  # -vv: the whole traceback
 
 
+def test_an_error_inside_a_library_names_the_plugins_line_that_called_it():
+    import json
+
+    class ReadsItsCalibration:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return json.loads("{calibration")  # (a damaged file: json raises, deep inside)
+
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("reads", ReadsItsCalibration())])
+    (info,) = plugins.plugins
+    here = ReadsItsCalibration.affecta_attributes.__code__
+    assert info.errors[0].startswith("affecta_attributes() raised JSONDecodeError")
+    assert info.errors[0].endswith(f"(at {here.co_filename}:{here.co_firstlineno + 2})")
+
+
+def test_an_import_interrupted_names_the_plugin_being_imported(site, caplog):
+    site("affecta-vib", "affecta_vib", "raise KeyboardInterrupt  # (a Ctrl-C in a hung import)\n")
+    with pytest.raises(KeyboardInterrupt):
+        load_plugins(autoload=True, builtins=())
+    assert "interrupted while loading plugin affecta_vib (affecta-vib): importing" in caplog.text
+
+
 def test_an_interrupted_load_names_what_was_being_loaded(caplog):
     class Hangs:
         @hookimpl
