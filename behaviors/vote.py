@@ -10,7 +10,9 @@ the deadline, a hazard that pre-empts the step, or the app stopping. :meth:`AskF
 keeps it for Learn, and :meth:`behaviors.learn.Learn.shutdown` records it on a stop. A question
 the safety guard pre-empts before anyone answered stays open while the robot recovers (a hand
 on the bumper while it asks is common, and the person's answer meanwhile counts); the step
-takes that answer when it resumes, or asks again. The whole
+takes that answer when it resumes in the same round, or asks again. (A custom tree that begins
+the round anew in between would have it answer another round's question: it is then logged
+and not recorded, the one case an accepted answer is not.) The whole
 "ask for a vote" of the paper (intro, perform the first, perform the second, this question) is
 assembled in :mod:`trees`.
 """
@@ -43,25 +45,26 @@ class AskForVote(Step):
         self.timeout_s = timeout_s
         self._question: Question | None = None
         self._kept: Question | None = None  # left open over a pre-emption (see the module doc)
+        self._kept_round: object = None  # the round's "done" set then: reset, it is another
         self._carried: Answer | None = None
 
     def on_start(self) -> None:
         s = self.s
         node, pair, person = self.bb.get(NODE), self.bb.get(PAIR), self.bb.get(PERSON)
         self._question = None
-        kept = self._kept
+        kept, same_round = self._kept, done_steps() is self._kept_round
         self._carried = self._take_kept()
-        if (
-            self._carried is not None
-            and kept is not None
-            and (
-                node is None
-                or pair is None
-                or (kept.node, (kept.first, kept.second)) != (tuple(node), tuple(pair))
+        if self._carried is not None and kept is not None and not same_round:
+            # a tree that began the round anew meanwhile (the stock trees resume at this
+            # step): that answer was to another round's question, so it is not this one's
+            log.warning(
+                "vote: an answer to question %s came while the robot recovered, but the round "
+                "was begun anew meanwhile: it is not recorded (%s, %s via %s)",
+                kept.id,
+                self._carried.choice,
+                self._carried.winner,
+                self._carried.source,
             )
-        ):
-            # (the round was begun anew meanwhile: that answer was about another pair)
-            log.warning("vote: an answer to an earlier question (%s) is not this round's", kept.id)
             self._carried = None
         if self._carried is not None:
             return  # answered while the robot recovered: nothing to ask again
@@ -122,7 +125,7 @@ class AskForVote(Step):
         if q is not None and new_status == Status.INVALID and s.votebox.answer_for(q.id) is None:
             # pre-empted unanswered (a hazard, or the app stopping): left open, so an answer
             # given while the robot recovers counts; taken on resuming, or by shutdown()
-            self._kept = q
+            self._kept, self._kept_round = q, done_steps()
         elif q is not None:
             answer = s.votebox.close(q.id)  # idempotent; later answers refused
             if answer is not None and new_status == Status.INVALID:

@@ -127,13 +127,15 @@ def test_an_answer_given_while_the_robot_recovers_from_a_hand_on_its_bumper_coun
         assert guard.status.name == "RUNNING"
         sim.set_bump("left", False)
         answer = rt.votebox.submit(question.id, "second", source="web", now=rt.now)
+        said = len(rt.robot.voice.said)
         assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=300) == "until"
-        asked_again = rt.votebox.current is not None and rt.votebox.current.id != question.id
+        ask = next(n for n in rt.root.iterate() if n.name == "Ask which fitted")
+        asked_again = ask.question in [u.text for u in rt.robot.voice.said[said:]]
     finally:
         rt.close()
     (interaction,), votes = _interactions(tmp_path)
     assert (interaction.winner, interaction.source) == (answer.winner, "web")
-    assert votes == 1 and not asked_again
+    assert votes == 1 and not asked_again  # not asked again for the answer they gave
 
 
 def test_an_answer_given_during_a_recovery_the_app_stops_in_is_in_the_store(tmp_path):
@@ -166,3 +168,27 @@ def test_unanswered_over_a_recovery_the_question_is_asked_again(tmp_path):
         assert ask.question in [u.text for u in rt.robot.voice.said[said:]]  # said aloud again
     finally:
         rt.close()
+
+
+def test_an_answer_kept_over_a_round_begun_anew_is_not_taken_for_the_new_round(tmp_path, caplog):
+    """A custom tree that resets the round while the robot recovers: the answer was to the
+    old round's question, and the new round asks its own (even for the same pair)."""
+    import py_trees
+
+    from behaviors.common import DONE
+
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        question = _asking(rt)
+        rt.robot.sim.roomba.set_bump("left")
+        rt.step()
+        rt.step()
+        rt.votebox.submit(question.id, "first", source="web", now=rt.now)
+        py_trees.blackboard.Blackboard.set(DONE, set())  # the round begun anew
+        rt.robot.sim.roomba.set_bump("left", False)
+        assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=600) == "until"
+    finally:
+        rt.close()
+    (interaction,), votes = _interactions(tmp_path)
+    assert interaction.source != "web" and votes == 0  # the new round's own question timed out
+    assert f"an answer to question {question.id} came while the robot recovered" in caplog.text
