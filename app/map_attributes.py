@@ -101,13 +101,15 @@ class AttributeMismatch:
                 "new map in another state directory."
             )
         new = [name for name in self.added if name not in self.changed]
-        for name in new:
-            adding = " ".join(f"--attribute {n}" for n in new)  # (all in one: each alone
-            lines.append(  # would give a new directory that lacks the others)
-                f"  - {name} is new: keep what the map learned and add it with "
+        if new:  # (all in one command: each alone would give a directory lacking the others)
+            adding = " ".join(f"--attribute {n}" for n in new)
+            lines.append(
+                f"  - {' and '.join(new)} {'is' if len(new) == 1 else 'are'} new: keep what the "
+                f"map learned and add {'it' if len(new) == 1 else 'them'} with "
                 f"`affecta map extend --state {state} {adding} --to NEWDIR`, "
-                f"then run with --state NEWDIR; or disable it "
-                f"([attributes.{name}] enabled = false)."
+                f"then run with --state NEWDIR; or disable "
+                + ", ".join(f"[attributes.{n}] enabled = false" for n in new)
+                + "."
             )
         for name in self.removed:
             if name in self.changed:

@@ -343,7 +343,7 @@ def weight_differences(
         said.add(attribute)
         out.append(
             f"{attribute} has weight {float(was):g} in the stored map, {float(now):g} "
-            f"configured (set [attributes.{attribute}] weight = {float(was):g} to go on with "
+            f"configured (set [attributes.{attribute}] weight = {float(was)!r} to go on with "
             "this map)"
         )
     return out

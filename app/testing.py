@@ -234,8 +234,9 @@ def quick_config(seed: int = 0, **sections: Any) -> Config:
 
 
 def seeded(config: Config, seed: int) -> Config:
-    """``config`` with everything seeded by ``seed``, as ``affecta simulate --seed`` does: the
-    simulated robot and room, the people, the runtime's choices and the map."""
+    """``config`` with everything seeded by ``seed``: the simulated robot and room, the
+    people, the runtime's choices and the map (``affecta simulate --seed`` leaves a map seed
+    the config sets; this does not, so a sweep varies the map too)."""
     return dataclasses.replace(
         config,
         robot=dataclasses.replace(

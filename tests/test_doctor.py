@@ -420,7 +420,7 @@ def test_the_stored_map_is_checked_against_what_the_robot_measures_now(tmp_path,
     _, lines, _ = doctor_cli(capsys, "--config", str(heavier), "--state", str(state))
     assert line_of(lines, "stored map").startswith(
         "✗ stored map: time_of_drive has weight 1 in the stored map, 2 configured "
-        "(set [attributes.time_of_drive] weight = 1 to go on with this map)"
+        "(set [attributes.time_of_drive] weight = 1.0 to go on with this map)"
     )
     bounded = {**only_drive, "time_of_drive": {"bounds": [0.0, 5.0]}}
     other = write_config(tmp_path, {**sim, "attributes": bounded}, "b.toml")

@@ -74,8 +74,8 @@ def test_a_mean_interval_is_cut_to_what_the_quantity_can_be():
     means = aggregate(runs)["s"]["means"]
     low, high = means["preferred_rate"]["ci95"]
     assert low == 0.0 and high == 1.0  # both cut: t gave about -0.5 and 1.6
-    assert means["interaction_regret"]["ci95"][0] == 0.0  # a regret is never negative
-    assert 0.0 < means["interaction_regret"]["ci95"][1] < 1.0
+    # a regret W[b*, x] - 1/2 is in [0, 1/2]: t gave about -0.33 and 0.53
+    assert means["interaction_regret"]["ci95"] == [0.0, 0.5]
 
 
 def test_repeats_run_in_processes_and_resume_from_their_files(tmp_path):

@@ -227,7 +227,7 @@ def test_a_failed_snapshot_keeps_the_record_and_is_retried(tmp_path, monkeypatch
         (
             {"weights": [2.0, 1.0, 1.0]},
             "tod has weight 1 in the stored map, 2 configured "
-            "(set [attributes.tod] weight = 1 to go on with this map)",
+            "(set [attributes.tod] weight = 1.0 to go on with this map)",
         ),
     ],
 )
@@ -333,10 +333,11 @@ def test_weight_differences_name_each_attribute_once_with_the_line_that_fits_the
     from app.memory import weight_differences
 
     dims = ("time_of_drive", "room_colour.x", "room_colour.y", "humidity")
-    said = weight_differences(dims, [1.0, 0.5, 0.5, 0.5], [1.0, 2.0, 2.0, 0.25])
+    said = weight_differences(dims, [1.0, 0.5, 0.5, 1 / 3], [1.0, 2.0, 2.0, 0.25])
     assert said == [
         "room_colour has weight 0.5 in the stored map, 2 configured "
         "(set [attributes.room_colour] weight = 0.5 to go on with this map)",
-        "humidity has weight 0.5 in the stored map, 0.25 configured "
-        "(set [attributes.humidity] weight = 0.5 to go on with this map)",
+        # the line to copy has every digit: 0.333333 would still differ from the map's
+        "humidity has weight 0.333333 in the stored map, 0.25 configured "
+        "(set [attributes.humidity] weight = 0.3333333333333333 to go on with this map)",
     ]

@@ -287,6 +287,23 @@ def test_votes_of_a_store_with_no_room_recorded_are_reported_under_unknown(state
     assert "| unknown |" in (out / "report.md").read_text()
 
 
+def test_a_room_named_unknown_and_rows_with_no_room_are_counted_together(state, tmp_path):
+    import shutil
+    import sqlite3
+
+    copy = tmp_path / "halves"
+    shutil.copytree(state, copy)
+    with sqlite3.connect(store_path(copy)) as db:
+        for table in ("interactions", "measurements"):
+            db.execute(f"UPDATE {table} SET room = CASE id % 2 WHEN 0 THEN 'unknown' END")
+    db.close()
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["rooms"]["unknown"]["votes"] == s["votes"]
+    assert sum(s["rooms"]["unknown"]["votes_per_behavior"]) == 2 * s["votes"]
+
+
 def test_a_report_reads_one_moment_of_a_store_a_robot_writes_to(state, tmp_path, monkeypatch):
     """Every count of a report from one snapshot: an interaction recorded while it is written
     (here, while the figures are drawn) is in none of its numbers rather than in some."""
@@ -379,6 +396,11 @@ def test_a_permutation_p_value_is_given_to_its_own_precision_without_degrees_of_
         {**base, "p_value": 0.0123, "method": "chi2", "resamples": 0, "significant": True}
     )
     assert "chi-square statistic 5.09 on 3 degrees of freedom, p = 0.012300" in asymptotic
+    tiny = _room_difference_line(
+        {**base, "p_value": 1e-4, "method": "permutation", "resamples": 9999,
+         "significant": True}
+    )  # fmt: skip
+    assert "permutation p < 0.001 (p = 1.0e-04: 9,999 random permutations)" in tiny
 
 
 def test_status_gives_the_best_behaviours_interval_from_its_votes(state, capsys):

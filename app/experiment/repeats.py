@@ -19,6 +19,7 @@ from __future__ import annotations
 import heapq
 import json
 import logging
+import math
 import multiprocessing
 import os
 import tempfile
@@ -65,8 +66,14 @@ MEANS: tuple[tuple[str, str, Callable[[dict[str, Any]], float | None]], ...] = (
 )
 
 
-#: The range every quantity in :data:`MEANS` can take (rates; regrets, which are in [0, 0.5]).
-MEAN_RANGE = (0.0, 1.0)
+#: The range each quantity in :data:`MEANS` can take: a regret ``W[b*, x] - 1/2`` is in
+#: [0, 1/2], a share of observers in [0, 1].
+MEAN_RANGE: dict[str, tuple[float, float]] = {
+    "interaction_regret": (0.0, 0.5),
+    "strong_regret": (0.0, 0.5),
+    "validation_regret": (0.0, 0.5),
+    "preferred_rate": (0.0, 1.0),
+}
 
 
 def run_file(out: Path, strategy: str, seed: int) -> Path:
@@ -345,7 +352,7 @@ def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
                 mean, lo, hi = mean_ci(values)
                 # (Student's t knows no bounds: with few runs it reaches past what a rate
                 # or a regret can be, so the interval is cut to the quantity's own range)
-                low, high = MEAN_RANGE
+                low, high = MEAN_RANGE.get(key, (-math.inf, math.inf))
                 means[key] = {
                     "label": label,
                     "mean": mean,

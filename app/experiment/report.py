@@ -163,9 +163,10 @@ def _room_difference_line(test: Mapping[str, Any] | None) -> str:
         # a Monte Carlo p-value: given to its own precision, with no degrees of freedom
         p = test["p_value"]
         spread = math.sqrt(p * (1 - p) / resamples)
+        shown = f"p = {p:.3f} (± {spread:.3f}" if p >= 0.001 else f"p < 0.001 (p = {p:.1e}"
         return (
             head + f"{test['test']}, Pearson's chi-square statistic {test['statistic']:.2f}, "
-            f"permutation p = {p:.3f} (± {spread:.3f}: {resamples:,} random permutations)."
+            f"permutation {shown}: {resamples:,} random permutations)."
         )
     return (
         head + f"{test['test']}, chi-square statistic {test['statistic']:.2f} on {test['dof']} "

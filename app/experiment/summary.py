@@ -106,7 +106,10 @@ def room_stats(store: Store, room: str, n_behaviors: int = 4) -> RoomStats:
     counts = store.vote_counts()
     for c in counts:
         if room_label(c.room) == room and 0 <= c.behavior < n_behaviors:
-            shown[c.behavior], votes[c.behavior], wins[c.behavior] = c.shown, c.votes, c.wins
+            # (added: a room named "unknown" and rows with none share the label)
+            shown[c.behavior] += c.shown
+            votes[c.behavior] += c.votes
+            wins[c.behavior] += c.wins
     interactions = _in_room(store.interactions(), room)
     best = next((b.behavior for b in best_per_room(counts) if b.room == room), None)
     voted = [b for b in range(n_behaviors) if votes[b]]

@@ -70,9 +70,10 @@ class PreferenceModel:
         """P(row beats column) averaged over the population of people (diagonal 0.5).
 
         The average over people's offsets, normal with sd ``person_sd``, is computed by
-        Gauss-Hermite quadrature: exact to about 1e-12 for this smooth integrand, where the
-        Monte Carlo mean of 4000 draws it replaced was off in the third decimal (a
-        validation pick's regret of .0436 for .0448), though quoted to four.
+        Gauss-Hermite quadrature: for the default spread exact to about 1e-13 (to 1e-5 for
+        an sd as wide as a whole intensity; more ``nodes`` for wider), where the Monte Carlo
+        mean of 4000 draws it replaced was off in the third decimal (a validation pick's
+        regret of .0436 for .0448), though quoted to four.
         """
         if self.person_sd > 0:
             x, w = np.polynomial.hermite.hermgauss(nodes)
