@@ -86,6 +86,22 @@ def positive_number(text: str) -> float:
     return value
 
 
+#: Longest participant label: a study's code, not a name or a note.
+MAX_LABEL = 64
+
+
+def participant_label(text: str) -> str:
+    """argparse ``type`` of ``--participant``: a study's code for a person ("P03"), 1 to
+    :data:`MAX_LABEL` printable characters with no spaces at its ends (kept in the store
+    with every vote, and so in every export a lab makes of it)."""
+    label = text.strip()
+    if not label or len(label) > MAX_LABEL or not label.isprintable():
+        raise argparse.ArgumentTypeError(
+            f"a participant label is 1 to {MAX_LABEL} printable characters, not {text!r}"
+        )
+    return label
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but usage errors exit with status 2 through one ``affecta:`` line."""
 

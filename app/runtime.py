@@ -368,14 +368,17 @@ class Runtime:
         votebox: VoteBox | None = None,
         sources: Sequence[Any] = (),
         room: str | None = None,
+        participant: str | None = None,
     ) -> Runtime:
         """Build and open everything for ``mode`` with the store in ``state_dir``.
 
         ``world`` (a :class:`~app.sim.world.SimWorld`) is needed for a simulated robot: it says
         which room the robot is in and brings the people. ``room`` labels the room for the
         store on the real robot (the simulation takes it from the world). ``sources`` are
-        extra vote sources polled each tick (terminal, buttons). On an error everything
-        opened so far is closed again.
+        extra vote sources polled each tick (terminal, buttons). ``participant`` labels whoever
+        the robot meets in this run, for the store (a study's participant code: on the robot
+        nobody is known otherwise; it wins over a simulated person's own label). On an error
+        everything opened so far is closed again.
         """
         _refuse_a_second()  # (before anything is opened)
         from app.hardware import build_robot
@@ -484,7 +487,11 @@ class Runtime:
                 attributes=attributes,
                 rng=rng,
                 room=room_of,
-                participant=_participant_in_run(world, memory),
+                participant=(
+                    _participant_in_run(world, memory)
+                    if participant is None
+                    else lambda: participant
+                ),
             )
             runtime = cls(
                 config=config,

@@ -520,3 +520,31 @@ def test_a_runtime_that_failed_to_open_does_not_block_the_next(tmp_path, monkeyp
     assert failed.value is not None  # (held: the half-built runtime is still referenced)
     rt = open_runtime(tmp_path / "b", "train", seed=5)
     rt.close()
+
+
+def test_a_participant_label_is_kept_with_every_interaction_of_the_run(tmp_path):
+    """``affecta run --participant P03``: on the robot nobody is known otherwise, and a study
+    analyses its votes per participant."""
+    from app.runtime import Runtime
+    from app.sim.world import SimWorld
+
+    world = SimWorld("2x3", gap_s=1.0, no_answer=0.0, seed=4)
+    rt = Runtime.open(quick_config(4), "train", state_dir=tmp_path, world=world, participant="P03")
+    try:
+        world.add_people(1, start=0.0)
+        rt.run(until=lambda r: r.counts.interactions >= 2, seconds=900, handle_signals=False)
+    finally:
+        rt.close()
+    with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
+        people = {i.person for i in store.interactions()}
+    assert people == {"P03"}
+
+
+@pytest.mark.parametrize("bad", ["", "   ", "x" * 65, "P\n03"])
+def test_a_participant_label_that_is_not_a_code_is_refused(bad, capsys):
+    from app.cli import main
+
+    with pytest.raises(SystemExit) as refused:
+        main(["run", "--participant", bad])
+    assert refused.value.code == 2
+    assert "a participant label is 1 to 64 printable characters" in capsys.readouterr().err

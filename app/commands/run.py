@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.cli import UserError, add_config_option, add_state_option
+from app.cli import UserError, add_config_option, add_state_option, participant_label
 from app.commands._common import StartupSignals, config_from_args, store_failures_said
 from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
@@ -23,6 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_state_option(p)
     p.add_argument("--mode", choices=MODES, default="train", help="which tree (default: train)")
     p.add_argument("--room", help="a label for the room the robot is in (kept with every vote)")
+    p.add_argument(
+        "--participant",
+        type=participant_label,
+        metavar="LABEL",
+        help="a study's code for the person the robot meets in this run (kept with every "
+        "vote; default: none)",
+    )
     p.add_argument("--minutes", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument(
         "--votes",
@@ -64,7 +71,13 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     web = None
     try:
         rt = Runtime.open(
-            config, args.mode, state_dir=state, votebox=votebox, sources=sources, room=args.room
+            config,
+            args.mode,
+            state_dir=state,
+            votebox=votebox,
+            sources=sources,
+            room=args.room,
+            participant=args.participant,
         )
     except (HardwareError, StoreError, MapMismatchError, BehaviorTableError, TreeError) as exc:
         raise UserError(str(exc)) from None
