@@ -531,6 +531,17 @@ class Runtime:
         )
 
     @property
+    def run_counts(self) -> Counts:
+        """What this run added (:attr:`counts` less what the store held when it started)."""
+        total, r = self.counts, self._resumed
+        return Counts(
+            measurements=total.measurements - r.measurements,
+            interactions=total.interactions - r.interactions,
+            votes=total.votes - r.votes,
+            rounds=total.rounds,
+        )
+
+    @property
     def transitions_logged(self) -> int:
         return self._recorder.count
 

@@ -7,6 +7,8 @@ its own when a bump, cliff or wheel drop arrived (app/hardware/roomba.py); the g
 tree aware of it and recovers:
 
 * **bump**: stop, back off for ``reverse_s``, turn away by a random 90..180 degrees, resume;
+  a bumper still pressed after that (a hand holding it, the robot wedged) is held until it is
+  let go, rather than backed off from again and again;
 * **cliff / wheel drop**: stop and hold until the sensors are clear (the driver refuses every
   motion meanwhile), then back off and turn away as for a bump (after a cliff);
 * **stale sensors / link down**: stop and hold until frames flow again; no motion.
@@ -125,6 +127,8 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             return "wheel-drop"
         if state.cliff:
             return "cliff"
+        if self._phase == "hold" and self._reason == "bumper-held" and state.bumped:
+            return "bumper-held"
         return None
 
     def _bump(self, base: Any, events: list[tuple[RoombaEvent, bool]]) -> str | None:
@@ -161,6 +165,13 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
                     base.turn_in_place(direction * cfg.turn_mm_s)
                     return Status.RUNNING
                 base.stop()
+                state = base.state
+                if state is not None and state.bumped and not self.bb.get(BUMPS_HANDLED):
+                    # backed off and turned, and still pressed: nothing to back off from
+                    # again, so hold until it is let go
+                    self._enter("hold", "bumper-held", now, detail="the bumper is still pressed")
+                    self._owed = None
+                    return Status.RUNNING
                 self._clear(now)
                 return Status.FAILURE
         except MotionRefused as exc:

@@ -345,3 +345,28 @@ def test_a_cliff_during_a_bump_recovery_is_counted_and_recovered_from(tmp_path):
         assert guard.handled == {"bump": 1, "cliff": 1}
     finally:
         rt.close()
+
+
+def test_a_bumper_held_down_is_held_for_not_backed_off_from_again_and_again(tmp_path):
+    """A hand keeps the bumper pressed while the robot asks: one back-off and turn, then the
+    guard holds (the wheels still) until it is let go, and only then does the task resume."""
+    rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
+    try:
+        assert rt.run(until=lambda r: statuses(r)["Ask which fitted"] == "RUNNING") == "until"
+        guard = next(n for n in rt.root.iterate() if n.name == "Safety guard")
+        roomba = rt.robot.sim.roomba
+        roomba.set_bump("left")
+        phases = []
+        for _ in range(150):  # 15 s with the bumper held
+            rt.step()
+            if not phases or phases[-1] != guard.phase:
+                phases.append(guard.phase)
+        assert phases.count("reverse") == 1, phases  # backed off once, not again and again
+        assert guard.phase == "hold" and roomba.wheel_velocities == (0, 0)
+        roomba.set_bump("left", False)
+        rt.step()
+        rt.step()
+        assert guard.phase == "clear"
+        assert rt.run(until=lambda r: statuses(r)["Ask which fitted"] == "RUNNING") == "until"
+    finally:
+        rt.close()

@@ -240,6 +240,25 @@ def test_cliff_while_moving_stops_and_safe_mode_is_restored(
     assert link.sim.mode == oi.MODE_SAFE and link.sim.wheel_velocities == (100, 100)
 
 
+def test_a_wheel_drop_frame_sends_only_the_stop_never_the_drive_again(
+    opened: tuple[SimLink, Roomba],
+) -> None:
+    """Lifted while it drives, the robot drops to Passive and reports 0/0 mm/s, which is not
+    the command in force: that is no reason to send the forward command again in the very
+    frame that says a wheel dropped."""
+    link, roomba = opened
+    roomba.drive_straight(250)
+    run(link, roomba, 0.3)  # (past the grace after the last drive write)
+    before = len(link.sim.command_log)
+    link.sim.set_wheel_drop("left")
+    run(link, roomba, 0.1)
+    assert "wheel-drop-stop" in [e.kind for e in roomba.events]
+    after = link.sim.command_log[before:]
+    drives = [r for r in after if r.opcode == oi.DRIVE_DIRECT]
+    assert drives, "the stop was sent"
+    assert all(r.args == bytes(4) for r in drives), [r.args.hex() for r in drives]
+
+
 def test_stale_stream_stops_the_wheels(opened: tuple[SimLink, Roomba]) -> None:
     link, roomba = opened
     roomba.drive_straight(100)

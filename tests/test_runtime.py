@@ -548,3 +548,23 @@ def test_a_participant_label_that_is_not_a_code_is_refused(bad, capsys):
         main(["run", "--participant", bad])
     assert refused.value.code == 2
     assert "a participant label is 1 to 64 printable characters" in capsys.readouterr().err
+
+
+def test_run_counts_are_this_runs_and_counts_the_stores(tmp_path):
+    """The end-of-run line of one participant's run says what that run added."""
+    rt = open_runtime(tmp_path, "train", seed=2)
+    try:
+        rt.run(until=lambda r: r.counts.interactions >= 1, seconds=900, handle_signals=False)
+        first = rt.counts
+    finally:
+        rt.close()
+    rt = open_runtime(tmp_path, "train", seed=2)
+    try:
+        assert rt.run_counts.interactions == 0 and rt.counts.interactions == first.interactions
+        rt.run(until=lambda r: r.run_counts.interactions >= 1, seconds=900, handle_signals=False)
+        this, store = rt.run_counts, rt.counts
+    finally:
+        rt.close()
+    assert this.interactions == store.interactions - first.interactions >= 1
+    with Store.open(store_path(tmp_path), create=False, readonly=True) as s:
+        assert s.totals().interactions == store.interactions

@@ -78,3 +78,21 @@ def test_sigterm_before_the_loop_runs_stops_the_robot_and_closes_the_store(tmp_p
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert again.returncode == 0, again.stderr
+
+
+def test_once_the_loop_is_over_a_ctrl_c_or_sigterm_waits_for_the_close(caplog):
+    """A quick double Ctrl-C broke out of the close: a vote taken in the last moment was
+    never written. During the close (``stopping()``) both signals only say so."""
+    import signal
+    import time
+
+    from app.commands._common import StartupSignals
+
+    before = signal.getsignal(signal.SIGINT)
+    with StartupSignals() as signals:
+        signals.stopping()
+        for signo in (signal.SIGINT, signal.SIGTERM):
+            os.kill(os.getpid(), signo)  # no KeyboardInterrupt, no SystemExit
+            time.sleep(0.01)  # (the handler runs between bytecodes of this thread)
+    assert caplog.text.count("already stopping; the store is being closed") == 2
+    assert signal.getsignal(signal.SIGINT) is before  # put back as it was

@@ -126,30 +126,36 @@ class StartupSignals:
     robot opened and perhaps driving, the store open. Within this guard it raises
     :class:`SystemExit` (status 143) instead, so the command's ``finally`` blocks and
     :meth:`Runtime.open`'s own clean-up stop the robot and close the store. Once the loop
-    has returned, :meth:`stopping` makes a further SIGTERM wait for the shutdown to finish
-    rather than cut it short. Only the main thread can install handlers; elsewhere this
-    does nothing.
+    has returned, :meth:`stopping` makes a further SIGTERM or Ctrl-C wait for the shutdown to
+    finish rather than cut it short (a quick double Ctrl-C otherwise broke out of the close:
+    a vote taken in the last moment was never written, and only the stop guard stopped the
+    robot). Only the main thread can install handlers; elsewhere this does nothing.
     """
 
     def __init__(self) -> None:
-        self._previous: Any = None
+        self._previous: dict[int, Any] = {}
         self._installed = False
 
     def __enter__(self) -> StartupSignals:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGTERM, self._raise)
+            self._previous = {
+                signal.SIGTERM: signal.signal(signal.SIGTERM, self._raise),
+                signal.SIGINT: signal.getsignal(signal.SIGINT),
+            }
             self._installed = True
         return self
 
     def __exit__(self, *exc: object) -> None:
         if self._installed:
-            signal.signal(signal.SIGTERM, self._previous)
+            for signo, handler in self._previous.items():
+                signal.signal(signo, handler)
             self._installed = False
 
     def stopping(self) -> None:
         """The loop is over: let the shutdown run to its end whatever arrives."""
         if self._installed:
             signal.signal(signal.SIGTERM, self._wait)
+            signal.signal(signal.SIGINT, self._wait)
 
     def _raise(self, signo: int, frame: Any) -> None:
         # once: a second signal must not cut short the clean-up this one starts
@@ -159,4 +165,8 @@ class StartupSignals:
 
     @staticmethod
     def _wait(signo: int, frame: Any) -> None:
-        log.warning("signal %d: already stopping; the store is being closed", signo)
+        log.warning(
+            "signal %d: already stopping; the store is being closed (to abandon that, kill -9: "
+            "the stop guard then stops the robot)",
+            signo,
+        )

@@ -110,7 +110,9 @@ def _parse_pose(text: str | None) -> Pose | None:
 
 
 def _write_status(path: Path, sim: SimRoomba) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    # this process's own temporary name: two simulators told the same file must not rename
+    # each other's (the second's rename found the first's file gone: a traceback)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(sim.status()))
     os.replace(tmp, path)
 

@@ -98,9 +98,10 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
         rt.close()
         if not rt.robot_left_stopped:
             _say_not_stopped(config.robot.port)
+    this, store = rt.run_counts, rt.counts
     print(
-        f"stopped ({reason}): {rt.counts.interactions} interactions, {rt.counts.votes} votes; "
-        f"ticks: {rt.stats.describe()}",
+        f"stopped ({reason}): this run {this.interactions} interactions, {this.votes} votes "
+        f"(the store: {store.interactions}, {store.votes}); ticks: {rt.stats.describe()}",
         file=sys.stderr,
     )
     # not 0 when the robot may still drive: under systemd a failed exit is what runs

@@ -818,9 +818,14 @@ class Roomba:
                         hazard = layout.hazard(values)
                     previous = self._previous = values
                     self._previous_hazard = hazard
-                if requested is not None and now - self._last_drive_write >= RUNAWAY_GRACE_S:
+                if (
+                    requested is not None
+                    and now - self._last_drive_write >= RUNAWAY_GRACE_S
+                    and (hazard is None or motion_allowed(*self._commanded, hazard))
+                ):
                     # what the robot says it runs (41 is the right wheel) against the command
-                    # in force: one it never heard is put right before the hazard check below
+                    # in force: one it never heard is put right before the hazard check below;
+                    # not a command this frame's hazard refuses (it would go out, then the stop)
                     reported = (values[requested[1]], values[requested[0]])
                     if reported != self._commanded:
                         self._check_drift(reported, now)
