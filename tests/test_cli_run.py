@@ -157,3 +157,33 @@ def test_a_transition_log_that_cannot_be_opened_is_one_line_and_records_no_run(t
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     with Store.open(store_path(state), create=False, readonly=True) as store:
         assert store.totals().runs == runs  # the refused start left no empty run behind
+
+
+def test_a_busy_web_port_is_said_before_the_robot_is_opened_or_a_run_recorded(tmp_path):
+    import socket
+
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    port = holder.getsockname()[1]
+    try:
+        config = tmp_path / "robot.toml"
+        config.write_text(  # (no robot on that port: opening it would fail differently)
+            '[robot]\nbackend = "roomba"\nport = "/dev/no-such-robot"\n'
+            f'[web]\nenabled = true\nhost = "127.0.0.1"\nport = {port}\n'
+        )
+        state = tmp_path / "state"
+        result = subprocess.run(
+            [sys.executable, "-m", "app", "run", "--config", str(config), "--state", str(state),
+             "--votes", "none"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )  # fmt: skip
+    finally:
+        holder.close()
+    assert result.returncode == 2, result.stderr
+    assert f"affecta: web: cannot serve on 127.0.0.1:{port}" in result.stderr
+    assert "no-such-robot" not in result.stderr  # the robot was never opened
+    assert not (state / "affecta.db").exists()  # and no run recorded

@@ -64,6 +64,13 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
         state = resolve_state_dir(args.state, config.store.state_dir)
     except StoreError as exc:
         raise UserError(str(exc)) from None
+    if config.web.enabled:  # (a busy port said before the robot is opened and a run recorded)
+        from app.web.server import check_can_serve
+
+        try:
+            check_can_serve(config.web)
+        except OSError as exc:
+            raise UserError(f"web: {exc}") from None
     votebox = VoteBox()
     sources: list[object] = []
     if args.votes in ("terminal", "both"):

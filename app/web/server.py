@@ -476,6 +476,24 @@ def sse_message(event: Event) -> bytes:
     return b"id: %d\ndata: %s\n\n" % (event.seq, data)
 
 
+def check_can_serve(config: WebConfig) -> None:
+    """OSError (as :meth:`WebServer.start` says it) when ``config``'s address cannot be bound
+    now: a check a command makes before it opens the robot, so a busy port does not cost a
+    handshake and a run recorded for nothing. (Another program may still take the port
+    between this and the start, which then fails as before.)"""
+    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+    probe = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # (as the server binds)
+        probe.bind((config.host, config.port))
+    except OSError as exc:
+        raise OSError(
+            f"cannot serve on {config.host}:{config.port}: {exc.strerror or exc}"
+        ) from exc
+    finally:
+        probe.close()
+
+
 class _HTTPServer(http.server.ThreadingHTTPServer):
     daemon_threads = True
     block_on_close = False  # stop() ends the streams itself; never wait on a slow client
