@@ -41,7 +41,7 @@ import time
 import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -401,26 +401,36 @@ class Store:
         path = Path(path)
         if path.is_dir():
             raise StoreError(f"{path}: is a directory, not a store file")
-        _refuse_orphaned_journal(path)
-        damage = check_wal(path)  # (before SQLite reads the log, and drops what follows it)
-        if damage is not None:
-            raise StoreError(damage.describe())
-        writer_lock = None
-        if not readonly and (create or path.exists()):
-            writer_lock = _lock_for_writing(path)
-        try:
-            # An empty file (0 bytes, or SQLite with nothing in it) is a store yet to be made.
-            empty = not path.exists() or path.stat().st_size == 0 or _check_existing(path)
-            if empty and (not create or readonly):
-                raise StoreError(f"{path}: no store here")
+        with _IN_PROCESS.opening(path, readonly=readonly) as live:
+            if live.stores == 0:
+                # the file's own checks; once a store of this process has it open they are
+                # done, and must not be redone: see _InProcess
+                _refuse_orphaned_journal(path)
+                damage = check_wal(path)  # (before SQLite reads the log, and drops the rest)
+                if damage is not None:
+                    raise StoreError(damage.describe())
+            writer_lock = None
+            if not readonly and (create or path.exists()):
+                writer_lock = _lock_for_writing(path, live)
             try:
-                conn = _connect(path, readonly=readonly)
-            except sqlite3.Error as exc:
-                raise _store_error(path, "cannot open", exc) from None
-        except BaseException:
-            if writer_lock is not None:
-                os.close(writer_lock)
-            raise
+                # An empty file (0 bytes, or SQLite with nothing in it) is a store yet to be
+                # made.
+                empty = (
+                    not path.exists()
+                    or path.stat().st_size == 0
+                    or (live.stores == 0 and _check_existing(path))
+                )
+                if empty and (not create or readonly):
+                    raise StoreError(f"{path}: no store here")
+                try:
+                    conn = _connect(path, readonly=readonly)
+                except sqlite3.Error as exc:
+                    raise _store_error(path, "cannot open", exc) from None
+            except BaseException:
+                if writer_lock is not None:
+                    live.close_later(writer_lock)
+                raise
+            live.opened(readonly=readonly)
         store = cls(path, conn, readonly=readonly, writer_lock=writer_lock)
         try:
             if not readonly:
@@ -513,8 +523,9 @@ class Store:
 
     def _drop_writer_lock(self) -> None:
         fd, self._writer_lock = self._writer_lock, None
-        if fd is not None:
-            os.close(fd)  # (closing the descriptor releases its flock)
+        # (closing the descriptor releases its flock; done once no store of this process has
+        # the file open, for closing any descriptor of it drops their SQLite locks)
+        _IN_PROCESS.closed(self._path, readonly=self._readonly, writer_lock=fd)
 
     def __enter__(self) -> Store:
         return self
@@ -1102,12 +1113,13 @@ def _refuse_orphaned_journal(path: Path) -> None:
         )
 
 
-def _lock_for_writing(path: Path) -> int:
+def _lock_for_writing(path: Path, live: _Live) -> int:
     """A descriptor holding an exclusive ``flock`` on ``path`` (made empty if missing).
 
     flock locks belong to the open file, not to the process, and do not meet SQLite's own
     (POSIX) locks, so holding one beside SQLite's connection is safe; closing the
-    descriptor, or the process ending however it ends, releases it.
+    descriptor, or the process ending however it ends, releases it. A descriptor refused the
+    lock is closed only once no store of this process has the file open (``live``).
     """
     try:
         fd = os.open(path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
@@ -1120,16 +1132,101 @@ def _lock_for_writing(path: Path) -> int:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        os.close(fd)
+        live.close_later(fd)
         raise StoreError(
             f"{path}: another process is writing this store (an 'affecta run' or "
             "'affecta simulate' on the same state directory?); stop it first, or use "
             "another --state"
         ) from None
     except OSError as exc:  # a file system without locks: say so rather than risk it
-        os.close(fd)
+        live.close_later(fd)
         raise StoreError(f"{path}: cannot lock it for writing ({exc.strerror or exc})") from None
     return fd
+
+
+@dataclass
+class _Live:
+    """What this process has open of one store file (see :class:`_InProcess`)."""
+
+    stores: int = 0
+    writers: int = 0
+    #: Descriptors of the file to close once no store has it open.
+    parked: list[int] = field(default_factory=list)
+
+    def opened(self, *, readonly: bool) -> None:
+        self.stores += 1
+        self.writers += 0 if readonly else 1
+
+    def close_later(self, fd: int) -> None:
+        if self.stores == 0:
+            os.close(fd)
+        else:
+            self.parked.append(fd)
+
+
+class _InProcess:
+    """The store files this process has open, and what may touch them meanwhile.
+
+    POSIX record locks belong to the process: closing *any* descriptor of a file drops every
+    lock the process holds on it, SQLite's included. Reading a store's header with ``open()``
+    while the robot's own connection was open (the web pages open the store per request)
+    dropped the robot's locks; the next ``sqlite3`` a person ran then took itself for the
+    last user, checkpointed and deleted the live write-ahead log, and every commit after that
+    went to a deleted file: lost at a crash, unseen by every other process. So while this
+    process has a store open, the file is neither opened nor closed outside SQLite: its checks
+    (done by the first open) are not redone, a second writer of this process is refused from
+    what is known here, and a descriptor of the file (a writer's flock) is closed only when the
+    last store of the file closes. (SQLite's own connections share descriptors and defer
+    their closing for just this reason.)
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._files: dict[str, _Live] = {}
+
+    @staticmethod
+    def _key(path: Path) -> str:
+        return os.path.realpath(path)
+
+    @contextmanager
+    def opening(self, path: Path, *, readonly: bool) -> Iterator[_Live]:
+        """Hold the file's entry while a store of it opens (the caller calls ``opened``)."""
+        with self._lock:
+            key = self._key(path)
+            live = self._files.setdefault(key, _Live())
+            if not readonly and live.writers:
+                raise StoreError(
+                    f"{path}: another store of this process is writing it; close that first"
+                )
+            try:
+                yield live
+            finally:
+                if live.stores == 0:
+                    for fd in live.parked:
+                        os.close(fd)
+                    live.parked.clear()
+                    del self._files[key]
+
+    def closed(self, path: Path, *, readonly: bool, writer_lock: int | None) -> None:
+        """A store of the file closed (its connection already is)."""
+        with self._lock:
+            key = self._key(path)
+            live = self._files.get(key)
+            if live is None:  # (an open that failed before it was counted)
+                if writer_lock is not None:
+                    os.close(writer_lock)
+                return
+            live.stores -= 1
+            live.writers -= 0 if readonly else 1
+            if writer_lock is not None:
+                live.parked.append(writer_lock)
+            if live.stores == 0:
+                for fd in live.parked:
+                    os.close(fd)
+                del self._files[key]
+
+
+_IN_PROCESS = _InProcess()
 
 
 def _store_error(path: Path, doing: str, exc: sqlite3.Error) -> StoreError:

@@ -511,13 +511,46 @@ def test_a_second_writer_is_refused_until_the_first_closes(tmp_path):
     path = tmp_path / DB_NAME
     first = Store.open(path)
     try:
-        with pytest.raises(StoreError, match="another process is writing this store"):
+        with pytest.raises(StoreError, match="another store of this process is writing it"):
             Store.open(path)
         with Store.open(path, create=False, readonly=True) as reader:  # readers are welcome
             assert reader.totals().measurements == 0
     finally:
         first.close()
     Store.open(path).close()  # closed: the next writer may open it
+
+
+def test_a_reader_opened_beside_the_robots_store_leaves_its_journal_alone(tmp_path):
+    """POSIX locks belong to the process: opening and closing any descriptor of the file
+    (reading its header, as every open did) dropped the robot's SQLite locks. The next
+    ``sqlite3`` a person ran then checkpointed and deleted the live write-ahead log, and
+    every later commit went to a deleted file: lost at a crash, unseen by other processes."""
+    import subprocess
+    import sys
+
+    path = filled_store_file(tmp_path / DB_NAME, rows=3)
+    robot = Store.open(path, create=False)  # the robot's store, as a run holds it
+    try:
+        with robot.transaction():
+            robot.add_update_event(np.zeros(3))
+        wal = path.with_name(path.name + "-wal")
+        assert wal.exists() and wal.stat().st_size > 0
+        for _ in range(3):  # the web pages: one read-only store per request
+            with Store.open(path, create=False, readonly=True) as page:
+                page.totals()
+        # a person looks at the store from a shell while the robot runs
+        look = "import sqlite3, sys; c = sqlite3.connect(sys.argv[1]); "
+        look += "print(c.execute('select count(*) from map_events').fetchone()[0]); c.close()"
+        seen = subprocess.run([sys.executable, "-c", look, str(path)], capture_output=True,
+                              text=True, check=True)  # fmt: skip
+        assert wal.exists(), "the live journal was deleted from under the robot"
+        with robot.transaction():  # a later commit is still seen by others
+            robot.add_update_event(np.ones(3))
+        again = subprocess.run([sys.executable, "-c", look, str(path)], capture_output=True,
+                               text=True, check=True)  # fmt: skip
+        assert int(again.stdout) == int(seen.stdout) + 1
+    finally:
+        robot.close()
 
 
 def test_a_writer_in_another_process_is_refused(tmp_path):
