@@ -251,6 +251,30 @@ def test_a_tapped_vote_is_recorded_in_the_store_and_reaches_the_map(driver, robo
     assert console_errors(driver) == []
 
 
+def test_a_vote_whose_reply_is_lost_is_not_called_not_counted(driver, robot, monkeypatch):
+    """The Wi-Fi drops after the vote reached the robot, before its reply: the page asks the
+    robot what it holds instead of telling the person their counted vote did not count."""
+    question = robot.votebox.open(
+        (2, 2), 1, 3, labels=("gentle", "lively"), now=robot.clock.now(), timeout_s=300
+    )
+    driver.get(robot.server.url + "/vote")
+    live(driver)
+    wait_for("the buttons", lambda: visible(driver, "vote-second"))
+    counted = robot.server.vote
+
+    def counted_then_cut_off(*args, **kwargs):
+        counted(*args, **kwargs)
+        raise ConnectionResetError("the Wi-Fi dropped before the reply")
+
+    monkeypatch.setattr(robot.server, "vote", counted_then_cut_off)
+    driver.find_element("id", "vote-second").click()
+    state = "return document.getElementById('vote-message').dataset.state"
+    wait_for("the page's verdict", lambda: js(driver, state) in ("accepted", "refused", "unknown"))
+    assert robot.votebox.answer_for(question.id).choice == "second"  # it did count
+    assert js(driver, state) == "accepted", text(driver, "vote-message")
+    assert "the second (lively)" in text(driver, "vote-message")
+
+
 def test_a_late_tap_is_refused_on_the_face_page(driver, robot):
     question = robot.votebox.open(
         (1, 1), 1, 3, labels=("quiet", "loud"), now=robot.clock.now(), timeout_s=10

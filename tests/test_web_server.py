@@ -147,6 +147,11 @@ def test_wrong_methods_are_405_with_allow(server):
     assert status == 405 and "error" in body
     status, _, body = client.request("BREW", "/face")
     assert status == 501 and "error" in body  # the base class's refusal is JSON too
+    # the event stream is GET only, and says the same whichever method is refused
+    status, headers, _ = client.request("OPTIONS", "/events")
+    assert (status, headers["allow"]) == (405, "GET")
+    status, headers, _ = client.request("HEAD", "/events")
+    assert (status, headers["allow"]) == (405, "GET")
 
 
 # ---- voting ----------------------------------------------------------------------------------

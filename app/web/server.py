@@ -496,6 +496,9 @@ def check_can_serve(config: WebConfig) -> None:
 
 class _HTTPServer(http.server.ThreadingHTTPServer):
     daemon_threads = True
+    #: Connections waiting to be accepted: socketserver's 5 timed a burst of clients out (a
+    #: class of phones opening the vote page at once).
+    request_queue_size = 128
     block_on_close = False  # stop() ends the streams itself; never wait on a slow client
 
     def __init__(
@@ -585,6 +588,8 @@ class _Handler(http.server.BaseHTTPRequestHandler):
     def _allowed(self, path: str) -> str | None:
         if path == VOTE_PATH:
             return "POST"
+        if path == "/events":  # (a stream: HEAD would only hold a connection open)
+            return "GET"
         if path in PAGES or path in API_GET or path.startswith("/static/"):
             return "GET, HEAD"
         return None

@@ -62,9 +62,27 @@ const VotePanel = (() => {
     const asked = question.id;
     lastMessageFor = asked;
     const result = await Affecta.postJSON("/api/vote", { question_id: asked, choice }, Affecta.token());
+    const label = choice === "first" ? el("label-first").textContent : el("label-second").textContent;
+    const thanks = `Thank you! You chose the ${choice}${label ? " (" + label + ")" : ""}.`;
     if (result.ok) {
-      const label = choice === "first" ? el("label-first").textContent : el("label-second").textContent;
-      say(`Thank you! You chose the ${choice}${label ? " (" + label + ")" : ""}.`, "accepted");
+      say(thanks, "accepted");
+    } else if (result.status === 0) {
+      // no answer came back: the vote may have reached the robot and the reply been lost (a
+      // Wi-Fi drop), so "not counted" could be false; ask the robot what it holds
+      say("Your vote may not have reached the robot: checking ...", "checking");
+      let now = null;
+      try {
+        const state = await Affecta.getJSON("/api/state");
+        now = state.ok && state.body ? state.body.question : null;
+      } catch (_) { now = null; }
+      if (now && now.id === asked && now.answered) {
+        if (now.choice === choice) say(thanks, "accepted");
+        else say("Not counted: this question already has an answer: one vote per question", "refused");
+      } else if (now && now.id === asked) {
+        say("Not counted: the robot cannot be reached; try again", "refused");
+      } else {
+        say("Could not confirm your vote: the robot cannot be reached, or has moved on", "unknown");
+      }
     } else {
       const reason = result.body && typeof result.body.error === "string" ? result.body.error : `refused (${result.status})`;
       say(`Not counted: ${reason}`, "refused");
