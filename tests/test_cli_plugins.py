@@ -102,6 +102,19 @@ def start_state(state, config_path):
     memory.close()
 
 
+def _resume_extended(store, state, config, plugins):
+    """The extended store resumed as the next run would: its map checked against the
+    config's attributes (a mismatch raises), then opened as the run's memory."""
+    check_stored_map(store, plugins, state)
+    run = store.start_run(mode="sim", config={})
+    return Memory.open(
+        store,
+        new_map_factory=new_map_factory(config, plugins),
+        run_id=run,
+        clock=VirtualClock(),
+    )
+
+
 def test_map_extend_adds_a_newly_enabled_attribute_into_a_new_state_dir(tmp_path, capsys):
     before = write_config(
         tmp_path,
@@ -133,14 +146,7 @@ def test_map_extend_adds_a_newly_enabled_attribute_into_a_new_state_dir(tmp_path
     out = capsys.readouterr().out
     assert "now audio_level, time_of_drive" in out
     with Store.open(tmp_path / "new" / DB_NAME) as store:
-        check_stored_map(store, plugins, tmp_path / "new")
-        run = store.start_run(mode="sim", config={})
-        memory = Memory.open(
-            store,
-            new_map_factory=new_map_factory(config, plugins),
-            run_id=run,
-            clock=VirtualClock(),
-        )
+        memory = _resume_extended(store, tmp_path / "new", config, plugins)
         assert memory.map.best_behavior((2, 3)) == 2  # the vote survived the extension
         assert (memory.map.vectors[:, :, 0] == 0.5).all()
         memory.close()
@@ -172,14 +178,7 @@ def test_map_extend_adds_two_new_attributes_at_once_as_the_refusal_says(tmp_path
     assert main(argv) == 0
     assert "with audio_level, room_colour" in capsys.readouterr().out
     with Store.open(tmp_path / "new" / DB_NAME) as store:
-        check_stored_map(store, plugins, tmp_path / "new")  # the new map is the config's
-        run = store.start_run(mode="sim", config={})
-        memory = Memory.open(
-            store,
-            new_map_factory=new_map_factory(config, plugins),
-            run_id=run,
-            clock=VirtualClock(),
-        )
+        memory = _resume_extended(store, tmp_path / "new", config, plugins)
         assert memory.map.attributes == plugins.dimensions
         assert memory.map.best_behavior((2, 3)) == 2  # the vote survived the extension
         memory.close()

@@ -25,6 +25,15 @@ def _asking(rt):
     return question
 
 
+def _hand_on_the_bumper(rt, side="left"):
+    """At the question, a hand on the bumper: two steps later the guard has pre-empted it."""
+    question = _asking(rt)
+    rt.robot.sim.roomba.set_bump(side)
+    rt.step()
+    rt.step()
+    return question
+
+
 def _interactions(state):
     with Store.open(store_path(state), create=False, readonly=True) as store:
         return store.interactions(), store.totals().votes
@@ -118,14 +127,10 @@ def test_an_answer_given_while_the_robot_recovers_from_a_hand_on_its_bumper_coun
     open meanwhile, so their answer (the web page says "accepted") is the round's vote."""
     rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
     try:
-        question = _asking(rt)
-        sim = rt.robot.sim.roomba
-        sim.set_bump("left")  # a hand on the bumper
-        rt.step()
-        rt.step()  # the guard has pre-empted the question
+        question = _hand_on_the_bumper(rt)
         guard = next(n for n in rt.root.iterate() if n.name == "Safety guard")
-        assert guard.status.name == "RUNNING"
-        sim.set_bump("left", False)
+        assert guard.status.name == "RUNNING"  # the guard has pre-empted the question
+        rt.robot.sim.roomba.set_bump("left", False)
         answer = rt.votebox.submit(question.id, "second", source="web", now=rt.now)
         said = len(rt.robot.voice.said)
         assert rt.run(until=lambda r: r.counts.interactions >= 1, seconds=300) == "until"
@@ -141,10 +146,7 @@ def test_an_answer_given_while_the_robot_recovers_from_a_hand_on_its_bumper_coun
 def test_an_answer_given_during_a_recovery_the_app_stops_in_is_in_the_store(tmp_path):
     rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
     try:
-        question = _asking(rt)
-        rt.robot.sim.roomba.set_bump("right")
-        rt.step()
-        rt.step()
+        question = _hand_on_the_bumper(rt, "right")
         answer = rt.votebox.submit(question.id, "first", source="web", now=rt.now)
     finally:
         rt.close()  # still recovering: the step never resumed to take the answer
@@ -155,11 +157,8 @@ def test_an_answer_given_during_a_recovery_the_app_stops_in_is_in_the_store(tmp_
 def test_unanswered_over_a_recovery_the_question_is_asked_again(tmp_path):
     rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
     try:
-        question = _asking(rt)
-        said = len(rt.robot.voice.said)
-        rt.robot.sim.roomba.set_bump("left")
-        rt.step()
-        rt.step()
+        question = _hand_on_the_bumper(rt)
+        said = len(rt.robot.voice.said)  # (the question was said before the hand came)
         rt.robot.sim.roomba.set_bump("left", False)
         assert rt.run(until=lambda r: _tip(r) == "Ask which fitted", seconds=120) == "until"
         again = rt.votebox.current
@@ -179,10 +178,7 @@ def test_an_answer_kept_over_a_round_begun_anew_is_not_taken_for_the_new_round(t
 
     rt = open_runtime(tmp_path, "train", room="6x5", no_answer=1.0)
     try:
-        question = _asking(rt)
-        rt.robot.sim.roomba.set_bump("left")
-        rt.step()
-        rt.step()
+        question = _hand_on_the_bumper(rt)
         rt.votebox.submit(question.id, "first", source="web", now=rt.now)
         py_trees.blackboard.Blackboard.set(DONE, set())  # the round begun anew
         rt.robot.sim.roomba.set_bump("left", False)
