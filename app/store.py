@@ -513,18 +513,20 @@ class Store:
             except sqlite3.Error as exc:
                 raise _store_error(self._path, "cannot close", exc) from None
             finally:
-                self._drop_writer_lock()
+                self._let_go()
 
     def _release(self) -> None:
         """Close without raising (an open that failed half-way)."""
         with suppress(sqlite3.Error):
             self._conn.close()
-        self._drop_writer_lock()
+        self._let_go()
 
-    def _drop_writer_lock(self) -> None:
+    def _let_go(self) -> None:
+        """Tell the process's record (:class:`_InProcess`) this store is closed, and hand it
+        the flock descriptor, if writing: closing that releases the flock, and is done once
+        no store of this process has the file open (closing any descriptor of it drops their
+        SQLite locks)."""
         fd, self._writer_lock = self._writer_lock, None
-        # (closing the descriptor releases its flock; done once no store of this process has
-        # the file open, for closing any descriptor of it drops their SQLite locks)
         _IN_PROCESS.closed(self._path, readonly=self._readonly, writer_lock=fd)
 
     def __enter__(self) -> Store:
@@ -1158,10 +1160,15 @@ class _Live:
         self.writers += 0 if readonly else 1
 
     def close_later(self, fd: int) -> None:
+        self.parked.append(fd)
         if self.stores == 0:
+            self.close_parked()
+
+    def close_parked(self) -> None:
+        """Close the parked descriptors (only once no store of the file is open)."""
+        for fd in self.parked:
             os.close(fd)
-        else:
-            self.parked.append(fd)
+        self.parked.clear()
 
 
 class _InProcess:
@@ -1201,10 +1208,8 @@ class _InProcess:
             try:
                 yield live
             finally:
-                if live.stores == 0:
-                    for fd in live.parked:
-                        os.close(fd)
-                    live.parked.clear()
+                if live.stores == 0:  # (the open failed)
+                    live.close_parked()
                     del self._files[key]
 
     def closed(self, path: Path, *, readonly: bool, writer_lock: int | None) -> None:
@@ -1221,8 +1226,7 @@ class _InProcess:
             if writer_lock is not None:
                 live.parked.append(writer_lock)
             if live.stores == 0:
-                for fd in live.parked:
-                    os.close(fd)
+                live.close_parked()
                 del self._files[key]
 
 
