@@ -275,6 +275,28 @@ def test_a_vote_whose_reply_is_lost_is_not_called_not_counted(driver, robot, mon
     assert "the second (lively)" in text(driver, "vote-message")
 
 
+def test_an_open_question_leaves_the_face_and_its_words_in_view(driver, robot):
+    """The panel with the buttons covers the bottom of the robot's screen: while a question
+    is open the face and the caption move up above it (they were under it: the mouth hidden
+    and the words said aloud unreadable)."""
+    driver.set_window_size(1000, 760)
+    try:
+        driver.get(robot.server.url + "/face")
+        live(driver)
+        publish_speech(robot.hub, robot.clock.now(), text="Which one fitted?", speaking=True)
+        robot.votebox.open((1, 2), 0, 3, labels=("calm", "wild"), now=robot.clock.now(),
+                           timeout_s=60)  # fmt: skip
+        wait_for("the buttons", lambda: visible(driver, "vote-first"))
+        wait_for("the caption", lambda: visible(driver, "caption"))
+        box = "return document.getElementById(arguments[0]).getBoundingClientRect().{}"
+        panel_top = js(driver, box.format("top"), "vote-panel")
+        assert js(driver, box.format("bottom"), "mouth") <= panel_top
+        assert js(driver, box.format("bottom"), "caption") <= panel_top
+        assert js(driver, box.format("top"), "eye-l") >= 0  # the whole face, not cut at the top
+    finally:
+        driver.set_window_size(900, 700)
+
+
 def test_a_late_tap_is_refused_on_the_face_page(driver, robot):
     question = robot.votebox.open(
         (1, 1), 1, 3, labels=("quiet", "loud"), now=robot.clock.now(), timeout_s=10

@@ -607,7 +607,8 @@ def store_markdown(
     test = summary.get("validation_test")
     if test is not None:
         lines += [
-            f"Validation study: {test['preferred']} of {test['observers']} observers preferred "
+            f"Validation study: {test['preferred']} of {test['observers']} "
+            f"{'observer' if test['observers'] == 1 else 'observers'} preferred "
             f"the robot's pick; exact one-sided binomial p = {_p(test['p_value'])} (normal "
             f"approximation {_p(test['p_value_normal'])}; the paper: 58/90, p = .004204 printed, "
             f"exact 0.004023).",

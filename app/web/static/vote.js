@@ -29,6 +29,7 @@ const VotePanel = (() => {
     if (!open) {
       // the robot closes a question on the tick after its answer: the person's "Thank you"
       // (or why it did not count) stays until the next question opens
+      fitAbovePanel();
       return;
     }
     const labels = Array.isArray(question.labels) ? question.labels : ["", ""];
@@ -37,6 +38,15 @@ const VotePanel = (() => {
     el("token-form").hidden = !(tokenRequired && !Affecta.token());
     if (lastMessageFor !== question.id) say("", "");
     tick();
+    fitAbovePanel();  // (last: measured with its buttons and labels in)
+  }
+
+  // On the face the panel covers the bottom of the screen: its height goes to --panel-h, by
+  // which the face and the caption move up above it while a question is open (style.css).
+  function fitAbovePanel() {
+    const panel = el("vote-panel");
+    const height = panel.hidden ? 0 : panel.getBoundingClientRect().height;
+    document.body.style.setProperty("--panel-h", `${Math.ceil(height)}px`);
   }
 
   // The deadline is on the robot's clock, which in simulation runs at its own pace (or stands
@@ -115,6 +125,7 @@ const VotePanel = (() => {
       if (value) { Affecta.setToken(value); el("token-form").hidden = true; say("", ""); }
     });
     setInterval(tick, 250);
+    window.addEventListener("resize", fitAbovePanel);
     render();
   }
 
