@@ -419,3 +419,9 @@ def test_status_gives_the_best_behaviours_interval_from_its_votes(state, capsys)
     assert count.votes == votes
     low, high = wilson_interval(count.wins, count.votes)
     assert (int(found[3]), int(found[4])) == (round(100 * low), round(100 * high))
+
+
+def test_one_observer_is_one_observer(state, tmp_path):
+    out = tmp_path / "one"
+    assert main(["report", "--state", str(state), "--out", str(out), "--validation", "0/1"]) == 0
+    assert "0 of 1 observer preferred" in (out / "report.md").read_text()
