@@ -376,11 +376,13 @@ class Store:
         *,
         readonly: bool,
         writer_lock: int | None = None,
+        key: str | None = None,
     ) -> None:
         self._path = path
         self._conn = conn
         self._readonly = readonly
         self._writer_lock = writer_lock  # a descriptor holding the file's flock, if writing
+        self._key = key  # the file's entry in _InProcess (None: not counted there)
         self._lock = threading.RLock()
         self._closed = False
         self._schema_version: int | None = None  # read once: only _upgrade changes it
@@ -401,37 +403,45 @@ class Store:
         path = Path(path)
         if path.is_dir():
             raise StoreError(f"{path}: is a directory, not a store file")
-        with _IN_PROCESS.opening(path, readonly=readonly) as live:
-            if live.stores == 0:
-                # the file's own checks; once a store of this process has it open they are
-                # done, and must not be redone: see _InProcess
-                _refuse_orphaned_journal(path)
-                damage = check_wal(path)  # (before SQLite reads the log, and drops the rest)
-                if damage is not None:
-                    raise StoreError(damage.describe())
+        with _IN_PROCESS.opening(path, readonly=readonly) as (key, live):
+            _refuse_orphaned_journal(path)  # (stat only)
+            damage = check_wal(path)  # (before SQLite reads the log, and drops what follows it)
+            if damage is not None:
+                raise StoreError(damage.describe())
             writer_lock = None
             if not readonly and (create or path.exists()):
                 writer_lock = _lock_for_writing(path, live)
+            conn: sqlite3.Connection | None = None
+            counted = False
             try:
+                has_data = path.exists() and path.stat().st_size > 0
                 # An empty file (0 bytes, or SQLite with nothing in it) is a store yet to be
-                # made.
-                empty = (
-                    not path.exists()
-                    or path.stat().st_size == 0
-                    or (live.stores == 0 and _check_existing(path))
-                )
+                # made. The header is read with open() only while no store of this process
+                # has the file open (see _InProcess); otherwise SQLite checks it, below.
+                first = live.stores == 0
+                empty = not has_data or (first and _check_existing(path))
                 if empty and (not create or readonly):
                     raise StoreError(f"{path}: no store here")
                 try:
                     conn = _connect(path, readonly=readonly)
                 except sqlite3.Error as exc:
                     raise _store_error(path, "cannot open", exc) from None
+                if has_data and not first:  # (another process may have changed it meanwhile)
+                    empty = _check_contents(path, conn)
+                    if empty and (not create or readonly):
+                        raise StoreError(f"{path}: no store here")
+                live.opened(readonly=readonly)
+                counted = True
+                store = cls(path, conn, readonly=readonly, writer_lock=writer_lock, key=key)
             except BaseException:
+                if counted:
+                    live.forget(readonly=readonly)
+                if conn is not None:
+                    with suppress(sqlite3.Error):
+                        conn.close()
                 if writer_lock is not None:
-                    live.close_later(writer_lock)
+                    live.let_go_of(writer_lock)
                 raise
-            live.opened(readonly=readonly)
-        store = cls(path, conn, readonly=readonly, writer_lock=writer_lock)
         try:
             if not readonly:
                 store._prepare(new=empty)
@@ -527,7 +537,8 @@ class Store:
         no store of this process has the file open (closing any descriptor of it drops their
         SQLite locks)."""
         fd, self._writer_lock = self._writer_lock, None
-        _IN_PROCESS.closed(self._path, readonly=self._readonly, writer_lock=fd)
+        key, self._key = self._key, None
+        _IN_PROCESS.closed(key, readonly=self._readonly, writer_lock=fd)
 
     def __enter__(self) -> Store:
         return self
@@ -1120,11 +1131,14 @@ def _lock_for_writing(path: Path, live: _Live) -> int:
 
     flock locks belong to the open file, not to the process, and do not meet SQLite's own
     (POSIX) locks, so holding one beside SQLite's connection is safe; closing the
-    descriptor, or the process ending however it ends, releases it. A descriptor refused the
-    lock is closed only once no store of this process has the file open (``live``).
+    descriptor, or the process ending however it ends, releases it. While a store of this
+    process has the file open, a descriptor is reused from ``live`` and handed back there
+    (closing it then would drop that store's SQLite locks).
     """
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+        fd = live.spare_descriptor() or os.open(
+            path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644
+        )
     except OSError as exc:
         raise StoreError(f"{path}: cannot open it ({exc.strerror or exc})") from None
     if sys.platform == "win32":  # (no flock: the robot runs Linux)
@@ -1134,14 +1148,14 @@ def _lock_for_writing(path: Path, live: _Live) -> int:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        live.close_later(fd)
+        live.let_go_of(fd)
         raise StoreError(
             f"{path}: another process is writing this store (an 'affecta run' or "
             "'affecta simulate' on the same state directory?); stop it first, or use "
             "another --state"
         ) from None
     except OSError as exc:  # a file system without locks: say so rather than risk it
-        live.close_later(fd)
+        live.let_go_of(fd)
         raise StoreError(f"{path}: cannot lock it for writing ({exc.strerror or exc})") from None
     return fd
 
@@ -1152,23 +1166,37 @@ class _Live:
 
     stores: int = 0
     writers: int = 0
-    #: Descriptors of the file to close once no store has it open.
-    parked: list[int] = field(default_factory=list)
+    #: Unlocked descriptors of the file, kept (not closed) while a store has it open.
+    spare: list[int] = field(default_factory=list)
 
     def opened(self, *, readonly: bool) -> None:
         self.stores += 1
         self.writers += 0 if readonly else 1
 
-    def close_later(self, fd: int) -> None:
-        self.parked.append(fd)
+    def forget(self, *, readonly: bool) -> None:
+        """A store of the file is closed (or never came to be, after :meth:`opened`)."""
+        self.stores -= 1
+        self.writers -= 0 if readonly else 1
         if self.stores == 0:
-            self.close_parked()
+            for fd in self.spare:
+                os.close(fd)
+            self.spare.clear()
 
-    def close_parked(self) -> None:
-        """Close the parked descriptors (only once no store of the file is open)."""
-        for fd in self.parked:
+    def spare_descriptor(self) -> int | None:
+        return self.spare.pop() if self.spare else None
+
+    def let_go_of(self, fd: int) -> None:
+        """Release ``fd``'s flock (if it holds one) and close it, or keep it unlocked while a
+        store of the file is open: an unlock is not a close, so SQLite's locks stay."""
+        if sys.platform != "win32":
+            import fcntl
+
+            with suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_UN)
+        if self.stores == 0:
             os.close(fd)
-        self.parked.clear()
+        else:
+            self.spare.append(fd)
 
 
 class _InProcess:
@@ -1180,9 +1208,10 @@ class _InProcess:
     dropped the robot's locks; the next ``sqlite3`` a person ran then took itself for the
     last user, checkpointed and deleted the live write-ahead log, and every commit after that
     went to a deleted file: lost at a crash, unseen by every other process. So while this
-    process has a store open, the file is neither opened nor closed outside SQLite: its checks
-    (done by the first open) are not redone, a second writer of this process is refused from
-    what is known here, and a descriptor of the file (a writer's flock) is closed only when the
+    process has a store open, its database file is not opened and closed outside SQLite:
+    the header is checked through SQLite instead (the journal's checks read the ``-wal``,
+    which SQLite holds no locks on), a second writer of this process is refused from what is
+    known here, and a writer's flock descriptor is unlocked and kept (and reused) until the
     last store of the file closes. (SQLite's own connections share descriptors and defer
     their closing for just this reason.)
     """
@@ -1191,46 +1220,48 @@ class _InProcess:
         self._lock = threading.Lock()
         self._files: dict[str, _Live] = {}
 
-    @staticmethod
-    def _key(path: Path) -> str:
-        return os.path.realpath(path)
-
     @contextmanager
-    def opening(self, path: Path, *, readonly: bool) -> Iterator[_Live]:
-        """Hold the file's entry while a store of it opens (the caller calls ``opened``)."""
+    def opening(self, path: Path, *, readonly: bool) -> Iterator[tuple[str, _Live]]:
+        """The file's key and entry, held while a store of it opens (the caller counts it
+        with :meth:`_Live.opened` once it has; the store keeps the key for its close)."""
         with self._lock:
-            key = self._key(path)
+            key = os.path.realpath(path)
             live = self._files.setdefault(key, _Live())
-            if not readonly and live.writers:
-                raise StoreError(
-                    f"{path}: another store of this process is writing it; close that first"
-                )
             try:
-                yield live
+                if not readonly and live.writers:
+                    raise StoreError(
+                        f"{path}: another store of this process is writing it; close that first"
+                    )
+                yield key, live
             finally:
-                if live.stores == 0:  # (the open failed)
-                    live.close_parked()
+                if live.stores == 0:  # (the open failed, or was refused)
                     del self._files[key]
 
-    def closed(self, path: Path, *, readonly: bool, writer_lock: int | None) -> None:
-        """A store of the file closed (its connection already is)."""
+    def closed(self, key: str | None, *, readonly: bool, writer_lock: int | None) -> None:
+        """A store closed (its connection already is); ``key`` is from its :meth:`opening`."""
         with self._lock:
-            key = self._key(path)
-            live = self._files.get(key)
-            if live is None:  # (an open that failed before it was counted)
+            live = self._files.get(key) if key is not None else None
+            if live is None:  # (a store made without open(): nothing else is counted)
                 if writer_lock is not None:
                     os.close(writer_lock)
                 return
-            live.stores -= 1
-            live.writers -= 0 if readonly else 1
+            assert key is not None
             if writer_lock is not None:
-                live.parked.append(writer_lock)
+                live.let_go_of(writer_lock)  # (unlocked now; closed with the last store)
+            live.forget(readonly=readonly)
             if live.stores == 0:
-                live.close_parked()
                 del self._files[key]
+
+    def forget_all(self) -> None:
+        """In a forked child: the parent's stores are not this process's (POSIX locks are not
+        inherited), and neither is its lock state."""
+        self._lock = threading.Lock()
+        self._files = {}
 
 
 _IN_PROCESS = _InProcess()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_IN_PROCESS.forget_all)
 
 
 def _store_error(path: Path, doing: str, exc: sqlite3.Error) -> StoreError:

@@ -693,3 +693,76 @@ def test_missing_counts_pass_over_a_damaged_raw_column(tmp_path):
     db.close()
     with Store.open(path, create=False, readonly=True) as store:
         assert store.missing_by_run() == {1: (4, {"tod": 1})}
+
+
+def _can_write_from_another_process(path: Path) -> bool:
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\nfrom app.store import Store, StoreError\n"
+        "try:\n    Store.open(sys.argv[1]).close()\nexcept StoreError:\n    sys.exit(3)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True)
+    assert done.returncode in (0, 3), done.stderr
+    return done.returncode == 0
+
+
+def test_a_closed_writer_lets_go_of_its_lock_while_a_reader_stays_open(tmp_path):
+    """The writer's flock descriptor is kept open beside a reader (closing it would drop the
+    reader's SQLite locks) but unlocked: the next writer, here or elsewhere, may open."""
+    path = filled_store_file(tmp_path / DB_NAME, rows=1)
+    writer = Store.open(path, create=False)
+    reader = Store.open(path, create=False, readonly=True)
+    try:
+        writer.close()
+        assert _can_write_from_another_process(path)
+        again = Store.open(path, create=False)  # and in this process
+        again.close()
+    finally:
+        reader.close()
+
+
+def test_refused_writers_beside_a_reader_do_not_pile_up_descriptors(tmp_path):
+    import subprocess
+    import sys
+
+    path = filled_store_file(tmp_path / DB_NAME, rows=1)
+    hold = (
+        "import sys, time\nfrom app.store import Store\n"
+        "s = Store.open(sys.argv[1], create=False)\nprint('open', flush=True)\ntime.sleep(60)\n"
+    )
+    other = subprocess.Popen([sys.executable, "-c", hold, str(path)], stdout=subprocess.PIPE,
+                             text=True)  # fmt: skip
+    try:
+        assert other.stdout is not None and other.stdout.readline().strip() == "open"
+        with Store.open(path, create=False, readonly=True):
+            before = len(os.listdir("/proc/self/fd"))
+            for _ in range(50):
+                with pytest.raises(StoreError, match="another process is writing"):
+                    Store.open(path, create=False)
+            assert len(os.listdir("/proc/self/fd")) <= before + 1
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_a_store_changed_by_another_process_is_checked_at_the_next_open_here(tmp_path):
+    """With a reader of this process open the header is not read with open(), but SQLite
+    still checks the file: a newer affecta's store is refused as before."""
+    path = filled_store_file(tmp_path / DB_NAME, rows=1)
+    with Store.open(path, create=False, readonly=True):
+        with sqlite3.connect(path) as other:  # a newer affecta, in another process
+            other.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+        other.close()
+        with pytest.raises(StoreError, match="made by a newer affecta"):
+            Store.open(path, create=False)
+
+
+def test_a_store_opened_by_a_relative_path_is_let_go_of_after_a_chdir(tmp_path, monkeypatch):
+    path = filled_store_file(tmp_path / DB_NAME, rows=1)
+    monkeypatch.chdir(tmp_path)
+    store = Store.open(DB_NAME, create=False)
+    monkeypatch.chdir("/")
+    store.close()
+    Store.open(path, create=False).close()  # not "another store of this process is writing"
