@@ -1135,10 +1135,10 @@ def _lock_for_writing(path: Path, live: _Live) -> int:
     process has the file open, a descriptor is reused from ``live`` and handed back there
     (closing it then would drop that store's SQLite locks).
     """
+    fd = live.spare_descriptor()
     try:
-        fd = live.spare_descriptor() or os.open(
-            path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644
-        )
+        if fd is None:
+            fd = os.open(path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
     except OSError as exc:
         raise StoreError(f"{path}: cannot open it ({exc.strerror or exc})") from None
     if sys.platform == "win32":  # (no flock: the robot runs Linux)
