@@ -30,7 +30,7 @@ import numpy as np
 from app.config import Config, ConfigError, config_to_dict
 from app.context_map import ContextMap
 from app.plugins import Plugins
-from app.sampling import DEFAULT_BUDGET_S, Attribute, Unavailable
+from app.sampling import DEFAULT_BUDGET_S, Attribute, Unavailable, attribute_of
 from app.store import Store, StoreError, store_path
 
 log = logging.getLogger(__name__)
@@ -94,8 +94,8 @@ class AttributeMismatch:
         for name in self.changed:
             lines.append(
                 f"  - {name}'s dimensions changed (the plugin was upgraded?): the map's "
-                f"{[d for d in self.stored if _attribute_of(d) == name]} are not the "
-                f"{[d for d in self.expected if _attribute_of(d) == name]} measured now. Go "
+                f"{[d for d in self.stored if attribute_of(d) == name]} are not the "
+                f"{[d for d in self.expected if attribute_of(d) == name]} measured now. Go "
                 f"back to the plugin version the map learned with; or disable it "
                 f"([attributes.{name}] enabled = false) to go on with it missing; or start a "
                 "new map in another state directory."
@@ -124,17 +124,13 @@ class AttributeMismatch:
         return "\n".join(lines)
 
 
-def _attribute_of(dim: str) -> str:
-    return dim.split(".", 1)[0]
-
-
 def attribute_mismatch(stored: Sequence[str], expected: Sequence[str]) -> AttributeMismatch | None:
     """None when the dimension names agree exactly; else how they differ."""
     s, e = tuple(stored), tuple(expected)
     if s == e:
         return None
-    s_attrs = list(dict.fromkeys(_attribute_of(d) for d in s))
-    e_attrs = list(dict.fromkeys(_attribute_of(d) for d in e))
+    s_attrs = list(dict.fromkeys(attribute_of(d) for d in s))
+    e_attrs = list(dict.fromkeys(attribute_of(d) for d in e))
     added = tuple(a for a in e_attrs if a not in s_attrs)
     removed = tuple(a for a in s_attrs if a not in e_attrs)
     # an attribute whose dimensions changed (a plugin update) counts as removed and added
@@ -142,7 +138,7 @@ def attribute_mismatch(stored: Sequence[str], expected: Sequence[str]) -> Attrib
         a
         for a in e_attrs
         if a in s_attrs
-        and [d for d in s if _attribute_of(d) == a] != [d for d in e if _attribute_of(d) == a]
+        and [d for d in s if attribute_of(d) == a] != [d for d in e if attribute_of(d) == a]
     )
     return AttributeMismatch(
         stored=s,
@@ -165,7 +161,7 @@ class MapLayoutError(StoreError):
 def layout_attributes(layout: tuple[Sequence[str], Sequence[float]] | None) -> set[str]:
     """The attribute names of a stored map's dimensions (``room_colour`` for
     ``room_colour.cos``); empty without a map. What an unclaimed config section is judged by."""
-    return set() if layout is None else {_attribute_of(dim) for dim in layout[0]}
+    return set() if layout is None else {attribute_of(dim) for dim in layout[0]}
 
 
 def with_unavailable_stand_ins(
@@ -188,7 +184,7 @@ def with_unavailable_stand_ins(
     measured = {a.name for a in plugins.enabled}
     groups: dict[str, list[tuple[str, float]]] = {}
     for dim, weight in zip(dims, weights, strict=True):
-        groups.setdefault(_attribute_of(dim), []).append((dim, float(weight)))
+        groups.setdefault(attribute_of(dim), []).append((dim, float(weight)))
     failed = ", ".join(p.name for p in plugins.plugins if not p.loaded or p.errors)
     attributes = dict(plugins.attributes)
     for name, members in groups.items():
@@ -378,7 +374,7 @@ def extend_map(
     clash = [n for n in names if n in cm.attributes]
     if clash:
         raise ValueError(f"the map already has the attribute(s) {clash}")
-    has = sorted({_attribute_of(n) for n in names} & {_attribute_of(d) for d in cm.attributes})
+    has = sorted({attribute_of(n) for n in names} & {attribute_of(d) for d in cm.attributes})
     if has:  # (an attribute whose dimensions were renamed: two copies could never be measured)
         raise ValueError(
             f"the map already has the attribute(s) {has}, with other dimensions: a map "

@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike
 
 from app.clock import Clock
 from app.context_map import ContextMap
+from app.sampling import attribute_of
 from app.store import Store, StoreError, encode_raw
 
 log = logging.getLogger(__name__)
@@ -337,7 +338,7 @@ def weight_differences(
     out: list[str] = []
     said: set[str] = set()
     for dim, was, now in zip(dimensions, stored, configured, strict=True):
-        attribute = dim.split(".", 1)[0]
+        attribute = attribute_of(dim)
         if float(was) == float(now) or attribute in said:
             continue
         said.add(attribute)

@@ -25,7 +25,7 @@ class RoomBest:
     total_votes: int
     #: Wilson 95% interval of the fitness: with a few votes a room's "best" is often not
     #: told apart from the next (64% of 14 votes is 39-84%).
-    ci95: tuple[float, float] = (0.0, 1.0)
+    ci95: tuple[float, float]
 
 
 #: The room of measurements and interactions the store has no room for (``affecta run``
@@ -179,7 +179,7 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
         lines.append("best behaviour per room: no votes yet")
     for b in data["best"]:
         name = labels.get(b["behavior"], str(b["behavior"]))
-        low, high = b.get("ci95") or (0.0, 1.0)
+        low, high = b["ci95"]
         lines.append(
             f"room {b['room']}: best behaviour {name} "
             f"({b['fitness']:.0%} of its {b['votes']} votes, 95% CI {low:.0%}-{high:.0%}; "

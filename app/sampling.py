@@ -265,6 +265,11 @@ class Sample:
         return not self.faults
 
 
+def attribute_of(dimension: str) -> str:
+    """The attribute a map dimension belongs to: ``NAME`` of ``NAME`` or ``NAME.PART``."""
+    return dimension.split(".", 1)[0]
+
+
 def map_dimensions(attributes: Sequence[Attribute]) -> tuple[str, ...]:
     """The map dimensions of ``attributes``, in order."""
     return tuple(d for a in attributes for d in a.map_dimensions)

@@ -404,9 +404,8 @@ def test_a_permutation_p_value_is_given_to_its_own_precision_without_degrees_of_
 
 
 def test_status_gives_the_best_behaviours_interval_from_its_votes(state, capsys):
+    import math
     import re
-
-    from app.stats import wilson_interval
 
     assert main(["status", "--state", str(state)]) == 0
     out = capsys.readouterr().out
@@ -417,7 +416,10 @@ def test_status_gives_the_best_behaviours_interval_from_its_votes(state, capsys)
     with Store.open(store_path(state), create=False, readonly=True) as store:
         (count,) = [c for c in store.vote_counts() if c.room == "6x5" and c.behavior == behaviour]
     assert count.votes == votes
-    low, high = wilson_interval(count.wins, count.votes)
+    # Wilson's score interval, written out here: (p + z²/2n ± z·√(p(1-p)/n + z²/4n²)) / (1 + z²/n)
+    z, n, p = 1.959963984540054, count.votes, count.wins / count.votes
+    centre, spread = p + z * z / (2 * n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    low, high = (centre - spread) / (1 + z * z / n), (centre + spread) / (1 + z * z / n)
     assert (int(found[3]), int(found[4])) == (round(100 * low), round(100 * high))
 
 

@@ -263,13 +263,12 @@ class WebServer:
         """Bind, serve in a background thread, and return the base URLs."""
         if self._httpd is not None:
             raise RuntimeError("the web server is already running")
-        family = socket.AF_INET6 if ":" in self.config.host else socket.AF_INET
         try:
-            httpd = _HTTPServer((self.config.host, self.config.port), _Handler, self, family)
+            httpd = _HTTPServer(
+                (self.config.host, self.config.port), _Handler, self, _family(self.config.host)
+            )
         except OSError as exc:
-            raise OSError(
-                f"cannot serve on {self.config.host}:{self.config.port}: {exc.strerror or exc}"
-            ) from exc
+            raise _cannot_serve(self.config, exc) from exc
         self._httpd = httpd
         self._stopping.clear()
         self.clock_rate.start()
@@ -481,17 +480,22 @@ def check_can_serve(config: WebConfig) -> None:
     now: a check a command makes before it opens the robot, so a busy port does not cost a
     handshake and a run recorded for nothing. (Another program may still take the port
     between this and the start, which then fails as before.)"""
-    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
-    probe = socket.socket(family, socket.SOCK_STREAM)
+    probe = socket.socket(_family(config.host), socket.SOCK_STREAM)
     try:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # (as the server binds)
         probe.bind((config.host, config.port))
     except OSError as exc:
-        raise OSError(
-            f"cannot serve on {config.host}:{config.port}: {exc.strerror or exc}"
-        ) from exc
+        raise _cannot_serve(config, exc) from exc
     finally:
         probe.close()
+
+
+def _family(host: str) -> socket.AddressFamily:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+def _cannot_serve(config: WebConfig, exc: OSError) -> OSError:
+    return OSError(f"cannot serve on {config.host}:{config.port}: {exc.strerror or exc}")
 
 
 class _HTTPServer(http.server.ThreadingHTTPServer):
