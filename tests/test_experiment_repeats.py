@@ -8,7 +8,7 @@ import pytest
 
 from app.experiment.protocol import Protocol
 from app.experiment.repeats import aggregate, run_file, run_repeats
-from app.experiment.report import write_repeats
+from app.experiment.report import repeats_markdown, write_repeats
 from app.stats import wilson_interval
 
 #: Every phase, the smallest counts: repeats are about the machinery, not the findings.
@@ -20,7 +20,16 @@ TINY = Protocol(
 )
 
 
-def _summary(seed: int, large: bool, small: bool, sig: bool, regret: float) -> dict:
+def _summary(
+    seed: int,
+    large: bool,
+    small: bool,
+    sig: bool,
+    regret: float,
+    *,
+    large_map: bool = True,
+    small_map: bool = True,
+) -> dict:
     return {
         "seed": seed,
         "strategy": "s",
@@ -29,6 +38,8 @@ def _summary(seed: int, large: bool, small: bool, sig: bool, regret: float) -> d
             "small_best_is_1": small,
             "validation_significant": sig,
             "all": large and small and sig,
+            "large_map_is_2": large_map,
+            "small_map_is_1": small_map,
         },
         "regret": {"weak_mean": regret, "strong_mean": 2 * regret},
         "validation": {
@@ -167,6 +178,7 @@ def test_a_run_file_that_is_a_directory_is_refused_before_any_run(tmp_path, monk
         pytest.param(lambda s: s.update(seed=s["seed"] + 1), id="another seed's run"),
         pytest.param(lambda s: s.update(strategy="uniform"), id="another strategy's run"),
         pytest.param(lambda s: s.pop("findings"), id="no findings"),
+        pytest.param(lambda s: s["findings"].pop("small_map_is_1"), id="from before the map's"),
         pytest.param(lambda s: s["validation"].update(observers=0), id="no observers"),
         pytest.param(lambda s: s["regret"].update(weak_mean="x"), id="regret not a number"),
     ],
@@ -250,3 +262,18 @@ def test_few_seeds_on_many_workers_run_one_job_per_run_instead():
     assert three[:2] == seeds(3)[:2]
     assert sorted((job[0], job[1]) for job in three[2:]) == [(("paper",), 2), (("thompson",), 2)]
     assert plan_jobs([], workers=2) == []
+
+
+def test_the_maps_findings_are_counted_apart_from_the_votes_and_shown_in_the_table():
+    """A run whose votes name 1 in 2x3 while its map names 2 there counts for the one finding
+    and not the other, and the report's table has a row for each."""
+    agrees = _summary(1, True, True, True, 0.1)
+    map_disagrees = _summary(2, True, True, True, 0.1, small_map=False)
+    f = aggregate({"s": [agrees, map_disagrees]})["s"]["findings"]
+    assert f["small_best_is_1"]["count"] == 2
+    assert f["small_map_is_1"]["count"] == 1 and f["large_map_is_2"]["count"] == 2
+    assert "all" in f and f["all"]["count"] == 2  # (the issue's three, not the map's)
+    runs = {"s": [agrees, map_disagrees]}
+    text = repeats_markdown({"aggregate": aggregate(runs), "strategies": ["s"], "seeds": [1, 2]})
+    assert "| the map names 1 in 2x3 | 1/2 = 50.0%" in text
+    assert "| the map names 2 in 6x5 | 2/2 = 100.0%" in text

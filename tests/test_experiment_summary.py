@@ -157,3 +157,41 @@ def test_the_room_difference_is_the_winners_chi_square_of_the_stores_counts(run_
         s["findings"][k] for k in ("large_best_is_2", "small_best_is_1", "validation_significant")
     )  # "all three" stays the issue's three
     assert "The rooms' votes" in (out / "report.md").read_text()
+
+
+def test_the_maps_pick_per_room_is_recounted_from_the_trained_map(run_and_summary):
+    """What the robot would perform in each training room: each of the room's measurements
+    located on the final map, the run's own rule at that node, the most common answer."""
+    run, s, out = run_and_summary
+    rule = run.best_rule()
+    with Store.open(store_path(run.state_dir), create=False, readonly=True) as store:
+        cm = store.latest_map()
+        measurements = [m for m in store.measurements() if m.mode != "validate"]
+    for key in ("large", "small"):
+        room = s["training"][key]["room"]
+        named = [0, 0, 0, 0]
+        unvoted = 0
+        for m in measurements:
+            if m.room != room:
+                continue
+            r, c = cm.locate(np.asarray(m.vector, dtype=np.float64))
+            pick = rule(cm.wins[r, c], cm.votes[r, c])
+            if pick is None:
+                unvoted += 1
+            else:
+                named[int(pick)] += 1
+        entry = s["training"][key]["map"]
+        assert entry["measurements"] == named and entry["unvoted"] == unvoted
+        top = max(named)
+        assert entry["best_behavior"] == named.index(top)  # (ties: the lower intensity)
+    expected = s["training"]["small"]["map"]["best_behavior"] == 1
+    assert s["findings"]["small_map_is_1"] is expected
+    assert "the map's pick (Figure 4)" in (out / "report.md").read_text()
+
+
+def test_the_maps_pick_ignores_nodes_without_votes_and_breaks_ties_low():
+    from app.experiment.summary import map_best
+
+    assert map_best({None: 9, 3: 2, 1: 2}) == 1
+    assert map_best({None: 4}) is None
+    assert map_best({2: 5, 0: 0}) == 2

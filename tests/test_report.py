@@ -427,3 +427,22 @@ def test_one_observer_is_one_observer(state, tmp_path):
     out = tmp_path / "one"
     assert main(["report", "--state", str(state), "--out", str(out), "--validation", "0/1"]) == 0
     assert "0 of 1 observer preferred" in (out / "report.md").read_text()
+
+
+def test_the_report_gives_what_the_map_names_in_each_room_beside_its_votes(state, tmp_path):
+    out = tmp_path / "report"
+    assert main(["report", "--state", str(state), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        cm = store.latest_map()
+        located = {
+            room: [cm.locate(m.vector) for m in store.measurements() if m.room == room]
+            for room in ("6x5", "2x3")
+        }
+    for room, nodes in located.items():
+        entry = s["rooms"][room]["map"]
+        named = [cm.best_behavior(n) for n in nodes]  # (the store's default rule: fitness)
+        assert entry["measurements"] == [named.count(b) for b in range(4)]
+        assert entry["unvoted"] == named.count(None)
+    text = (out / "report.md").read_text()
+    assert "| room | best by its votes | worst | votes | measurements | the map's pick |" in text

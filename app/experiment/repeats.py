@@ -44,15 +44,31 @@ FINDINGS: tuple[tuple[str, str], ...] = (
     ("all", "all three"),
 )
 #: Findings reported beside those, not part of "all three": (key, label, function of one
-#: run's summary). Derived from the training counts, so run files from before they were
-#: reported count too.
+#: run's summary). The rooms' difference is derived from the training counts (run files from
+#: before it was reported count too); a run file without the map's findings is run again.
 MORE_FINDINGS: tuple[tuple[str, str, Callable[[dict[str, Any]], bool]], ...] = (
     (
         "rooms_differ",
         "the rooms' votes differ (p < .05)",
         lambda s: bool((room_difference(s.get("training", {})) or {}).get("significant", False)),
     ),
+    # Figure 4's: what the trained map names where each room's measurements fall (the
+    # behaviour the robot would perform there), which the vote counts above need not show
+    (
+        "large_map_is_2",
+        "the map names 2 in 6x5",
+        lambda s: bool(s["findings"]["large_map_is_2"]),
+    ),
+    (
+        "small_map_is_1",
+        "the map names 1 in 2x3",
+        lambda s: bool(s["findings"]["small_map_is_1"]),
+    ),
 )
+#: Figure 4's findings, of :data:`MORE_FINDINGS`.
+MAP_FINDINGS = ("large_map_is_2", "small_map_is_1")
+#: The findings a run file must hold as they were measured (the rest are derived from it).
+STORED_FINDINGS = (*(key for key, _ in FINDINGS), *MAP_FINDINGS)
 #: Means reported per strategy: (key, label, function of one run's summary).
 MEANS: tuple[tuple[str, str, Callable[[dict[str, Any]], float | None]], ...] = (
     ("interaction_regret", "regret / interaction", lambda s: s["regret"]["weak_mean"]),
@@ -306,7 +322,7 @@ def _unusable(data: dict[str, Any], strategy: str, seed: int) -> str | None:
         )
     findings = data.get("findings")
     if not isinstance(findings, dict) or any(
-        not isinstance(findings.get(key), bool) for key, _ in FINDINGS
+        not isinstance(findings.get(key), bool) for key in STORED_FINDINGS
     ):
         return "lacks the findings"
     validation = data.get("validation")
@@ -372,4 +388,13 @@ def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     return out
 
 
-__all__ = ["FINDINGS", "MEANS", "MORE_FINDINGS", "aggregate", "one_run", "run_file", "run_repeats"]
+__all__ = [
+    "FINDINGS",
+    "MAP_FINDINGS",
+    "MEANS",
+    "MORE_FINDINGS",
+    "aggregate",
+    "one_run",
+    "run_file",
+    "run_repeats",
+]

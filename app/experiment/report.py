@@ -19,6 +19,7 @@ import dataclasses
 import json
 import logging
 import math
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,11 +28,13 @@ from app.context_map import ContextMap
 from app.experiment import figures
 from app.experiment.outdir import output_dir, staged_report
 from app.experiment.protocol import Protocol, ProtocolRun
-from app.experiment.repeats import FINDINGS, MEANS, MORE_FINDINGS
+from app.experiment.repeats import FINDINGS, MAP_FINDINGS, MEANS, MORE_FINDINGS
 from app.experiment.summary import (
     PAPER,
     RoomStats,
     experiment_summary,
+    map_pick_json,
+    map_picks,
     room_nodes,
     room_stats,
     rooms_in,
@@ -172,6 +175,39 @@ def _room_difference_line(test: Mapping[str, Any] | None) -> str:
         head + f"{test['test']}, chi-square statistic {test['statistic']:.2f} on {test['dof']} "
         f"degrees of freedom, p = {_p(test['p_value'])}."
     )
+
+
+def map_pick_cell(entry: Mapping[str, Any] | None) -> str:
+    """The map's pick in a room (summary.json's ``map``), with how many of the room's
+    measurements fall at nodes naming it and what the rest name."""
+    if entry is None:
+        return "—"
+    counts = list(entry["measurements"])
+    total = sum(counts) + entry["unvoted"]
+    best = entry["best_behavior"]
+    if best is None:
+        return f"none (no vote reached the nodes of its {total} measurements)"
+    others = [f"{b}: {n}" for b, n in enumerate(counts) if n and b != best]
+    if entry["unvoted"]:
+        others.append(f"no votes: {entry['unvoted']}")
+    rest = f"; {', '.join(others)}" if others else ""
+    return f"{best}, at {counts[best]} of {total} measurements{rest}"
+
+
+def _map_disagreement(training: Mapping[str, Any]) -> list[str]:
+    """A sentence for each room whose map pick is not its votes' best."""
+    out = []
+    for entry in training.values():
+        pick = (entry.get("map") or {}).get("best_behavior")
+        if pick is not None and pick != entry["best_behavior"]:
+            out.append(
+                f"\nIn {entry['room']} the map names {pick} where the room's own votes name "
+                f"{entry['best_behavior']}: every vote also counts, at half weight a step, at "
+                "every other node, so where the rooms' regions interleave on the map the other "
+                "room's votes outweigh this one's. The robot in this room would perform "
+                f"{pick}."
+            )
+    return out
 
 
 def _room_table(stats: Sequence[RoomStats], labels: Mapping[int, str]) -> list[str]:
@@ -335,6 +371,11 @@ def run_markdown(
             f"({_pct(float(paper['worst_fitness']))}) | "
             f"{worst} ({_pct(fit[worst] if worst is not None else None)}) |"
         )
+    for key, name in (("large", "6x5"), ("small", "2x3")):
+        lines.append(
+            f"| {name}: the map's pick (Figure 4) | {PAPER[key]['best']} (its region) | "
+            f"{map_pick_cell(t[key].get('map'))} |"
+        )
     lines += [
         f"| 4x4: robot's pick | not reported | {v['picked_behavior']} "
         f"(attempts: {', '.join(str(a['pick']) for a in v['attempts'])}; "
@@ -352,7 +393,14 @@ def run_markdown(
         + "; ".join(
             f"{label}: {'yes' if summary['findings'][key] else 'no'}" for key, label in FINDINGS
         )
+        + ". Figure 4's: "
+        + "; ".join(
+            f"{label}: {'yes' if summary['findings'][key] else 'no'}"
+            for key, label, _ in MORE_FINDINGS
+            if key in MAP_FINDINGS
+        )
         + ".",
+        *_map_disagreement(t),
         "",
         _room_difference_line(summary.get("room_difference")),
         "",
@@ -513,6 +561,7 @@ def write_store_report(
                 if any(room_label(m.room) == r and m.mode != "validate" for m in measurements)
             ]
             stats = [room_stats(store, r, cm.n_behaviors) for r in trained]
+            learned = map_picks(store, cm, best_rule)
             validation_nodes = room_nodes(store, cm, validation=True)
             picks: dict[str, list[int | None]] = {}
             for room, nodes in validation_nodes.items():
@@ -524,7 +573,13 @@ def write_store_report(
             missing = missing_in_store(store.missing_by_run())
         summary: dict[str, Any] = {
             "state_dir": str(state_dir),
-            "rooms": {s.room: s.to_json() for s in stats},
+            "rooms": {
+                s.room: {
+                    **s.to_json(),
+                    "map": map_pick_json(learned.get(s.room, Counter()), cm.n_behaviors),
+                }
+                for s in stats
+            },
             "validation": {
                 room: {"attempt_picks": p, "nodes": [list(n) for n in validation_nodes[room]]}
                 for room, p in picks.items()
@@ -581,17 +636,21 @@ def store_markdown(
         "",
         "## Best and worst behaviour per room",
         "",
-        "| room | best | worst | votes | measurements |",
-        "|---|---|---|---:|---:|",
+        "| room | best by its votes | worst | votes | measurements | the map's pick |",
+        "|---|---|---|---:|---:|---|",
     ]
     for s in stats:
         best = "—" if s.best is None else f"{s.best} ({_pct(s.fitness[s.best])})"
         worst = "—" if s.worst is None else f"{s.worst} ({_pct(s.fitness[s.worst])})"
-        lines.append(f"| {s.room} | {best} | {worst} | {s.voted} | {s.measurements} |")
+        learned = map_pick_cell(summary["rooms"][s.room].get("map"))
+        lines.append(f"| {s.room} | {best} | {worst} | {s.voted} | {s.measurements} | {learned} |")
     lines += [
         "",
         "The paper found 2 best (73%) and 0 worst (20%) in its 6x5 m room, 1 best (66.7%) and "
-        "3 worst (27.3%) in its 2x3 m room.",
+        "3 worst (27.3%) in its 2x3 m room. The map's pick is what the robot would perform in "
+        "the room now: the trained map's best behaviour at the node of each of the room's "
+        "measurements, the most common (Figure 4 read room by room).",
+        *_map_disagreement({s.room: summary["rooms"][s.room] for s in stats}),
         "",
     ]
     if summary["validation"]:

@@ -8,6 +8,13 @@ can recount any number from the store itself.
 **Fitness** is the paper's: per room, a behaviour's positive votes / votes it took part in,
 from the interactions recorded in that room (not the map's neighbourhood-weighted sums).
 
+**The map's pick** per room is what the robot has learned to perform there: the best
+behaviour (by the run's own rule) at the node the trained map places each of the room's
+measurements at, the most common of those (Figure 4 read room by room). It can differ from
+the room's best by its votes: every vote also counts at every other node, at half weight a
+step, so where two rooms' regions interleave on the map one room's votes can outweigh the
+other's own.
+
 **Regret** (simulation only; a real robot's people have no known true preferences). With
 ``W[i, j]`` the population's probability of preferring ``i`` over ``j`` in a room
 (:meth:`app.sim.people.PreferenceModel.win_matrix`) and ``b*`` its true best
@@ -34,6 +41,7 @@ import numpy as np
 
 from app.context_map import ContextMap
 from app.experiment.protocol import ALPHA, ProtocolRun
+from app.learning import BestRule
 from app.run_summary import best_per_room, room_label
 from app.sim.people import PreferenceModel
 from app.sim.room import room_from_label
@@ -164,6 +172,37 @@ def room_nodes(store: Store, cm: ContextMap, *, validation: bool = False) -> dic
     return out
 
 
+def map_picks(
+    store: Store, cm: ContextMap, rule: BestRule | None = None, *, validation: bool = False
+) -> dict[str, Counter[int | None]]:
+    """Per room, how many of its measurements the map ``cm`` names each behaviour for: the best
+    by ``rule`` (the strategy's; default the paper's fitness) at the node each is placed at now
+    (:func:`room_nodes`); None counts the measurements whose node no vote has reached."""
+    out: dict[str, Counter[int | None]] = {}
+    for room, nodes in room_nodes(store, cm, validation=validation).items():
+        picks: Counter[int | None] = Counter()
+        for node, n in nodes.items():
+            picks[cm.best_behavior(node, rule)] += n
+        out[room] = picks
+    return out
+
+
+def map_best(picks: Mapping[int | None, int]) -> int | None:
+    """The behaviour the map names for most of a room's measurements (ties: the lower
+    intensity); None when no vote has reached any of their nodes."""
+    named = [(n, -b) for b, n in picks.items() if b is not None and n > 0]
+    return -max(named)[1] if named else None
+
+
+def map_pick_json(picks: Mapping[int | None, int], n_behaviors: int = 4) -> dict[str, Any]:
+    """A room's :func:`map_picks` as summary.json holds it."""
+    return {
+        "best_behavior": map_best(picks),
+        "measurements": [picks.get(b, 0) for b in range(n_behaviors)],
+        "unvoted": picks.get(None, 0),
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # Regret
 
@@ -290,6 +329,9 @@ def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
             entry["simple_regret"] = simple_regret(model, room, stats.best)
             entry["participants"] = sum(1 for x in run.participants if x.room == room)
             training[key] = entry
+        picks = map_picks(store, store.latest_map(), run.best_rule())
+        for entry in training.values():
+            entry["map"] = map_pick_json(picks.get(entry["room"], Counter()))
         train_rooms = {p.large_room, p.small_room}
         trained = [i for i in store.interactions() if i.room in train_rooms]
         measurements = store.measurements()
@@ -303,6 +345,9 @@ def experiment_summary(run: ProtocolRun) -> dict[str, Any]:
     findings["all"] = all(findings.values())  # (the three the issue names)
     rooms = room_difference(training)
     findings["rooms_differ"] = rooms is not None and bool(rooms["significant"])
+    # Figure 4's finding: what the robot's map names in each room, beside what its votes say
+    findings["large_map_is_2"] = training["large"]["map"]["best_behavior"] == PAPER["large"]["best"]
+    findings["small_map_is_1"] = training["small"]["map"]["best_behavior"] == PAPER["small"]["best"]
     return {
         "seed": run.seed,
         "strategy": run.strategy,
@@ -355,6 +400,9 @@ __all__ = [
     "experiment_summary",
     "finite_or_none",
     "interaction_regret",
+    "map_best",
+    "map_pick_json",
+    "map_picks",
     "room_difference",
     "room_nodes",
     "room_stats",
