@@ -19,6 +19,7 @@ It records the time of every tick (:class:`TickStats`), writes each behaviour's 
 change to ``transitions.jsonl`` in the state directory (:func:`read_transitions` replays it,
 ``affecta status --transitions`` prints it), and SIGINT/SIGTERM during :meth:`Runtime.run`
 end the loop cleanly: the tree is stopped (wheels and antenna stop), the store is closed.
+Ctrl-Z (SIGTSTP) stops the wheels and the antenna before the process is suspended.
 
 Programmatic control (for experiments)::
 
@@ -323,6 +324,8 @@ class Runtime:
         self.ticks = 0
         self._resumed = resumed if resumed is not None else Counts()
         self._stop = threading.Event()
+        # Ctrl-Z (SIGTSTP) during run(): stop the robot, then suspend (see _suspend)
+        self._suspend_asked = False
         self._closed = False
         #: After :meth:`close`: whether the robot was left stopped (False: its link was down
         #: and neither the driver nor the stop guard could reach it; it may still be driving).
@@ -699,6 +702,8 @@ class Runtime:
                     break
                 self.step()
                 ticks += 1
+                if self._suspend_asked:
+                    self._suspend()
                 if paced:
                     assert pace is not None
                     ahead = (self.clock.now() - start) / pace - (time.monotonic() - wall_start)
@@ -722,6 +727,24 @@ class Runtime:
     def stop(self) -> None:
         """Ask :meth:`run` to return after the current tick (safe from a signal handler)."""
         self._stop.set()
+
+    def _suspend(self) -> None:
+        """Ctrl-Z: stop the wheels and the antenna, then suspend the process as the shell
+        asked (SIGSTOP); when it is continued (``fg``, ``bg``, SIGCONT) the tree goes on.
+
+        SIGTSTP's default would suspend at once, and the Open Interface has no timeout: the
+        robot would run its last drive command for as long as the app stayed suspended,
+        into whatever is in its way (the stop guard only acts when the app's process is gone).
+        """
+        self._suspend_asked = False
+        log.warning("suspending (Ctrl-Z): stopping the robot first; `fg` to go on")
+        for what, stop in (("wheels", self.robot.base.stop), ("antenna", self.robot.antenna.stop)):
+            try:
+                stop()
+            except Exception:
+                log.exception("suspending: stopping the %s failed", what)
+        os.kill(os.getpid(), signal.SIGSTOP)
+        log.warning("continued after a suspension: the robot stood meanwhile; the task goes on")
 
     def _install_signals(self) -> Callable[[], None] | None:
         if threading.current_thread() is not threading.main_thread():
@@ -750,6 +773,12 @@ class Runtime:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
+
+        def on_suspend(signo: int, frame: Any) -> None:
+            self._suspend_asked = True  # (the loop stops the robot, between two ticks)
+
+        if hasattr(signal, "SIGTSTP"):
+            previous[signal.SIGTSTP] = signal.signal(signal.SIGTSTP, on_suspend)
 
         def restore() -> None:
             for sig, handler in previous.items():

@@ -10,7 +10,8 @@ tree aware of it and recovers:
   a bumper still pressed after that (a hand holding it, the robot wedged) is held until it is
   let go, rather than backed off from again and again;
 * **cliff / wheel drop**: stop and hold until the sensors are clear (the driver refuses every
-  motion meanwhile), then back off and turn away as for a bump (after a cliff);
+  motion meanwhile), then back off and turn away as for a bump; one that came and went
+  between two ticks (the driver stopped the wheels for it) is backed off from all the same;
 * **stale sensors / link down**: stop and hold until frames flow again; no motion.
 
 A back-off once owed is owed until the turn away is done: a short stall or a dropped link
@@ -40,6 +41,9 @@ log = logging.getLogger(__name__)
 
 #: Driver events the guard reacts to.
 HAZARD_EVENTS = ("bump-stop", "cliff-stop", "wheel-drop-stop", "stale-stop", "link-down")
+#: The driver's stops for a hazard the guard backs off from even when it has cleared by the
+#: tick (a bump is handled by :meth:`SafetyGuard._bump`, which knows whose business it was).
+_STOP_REASONS = {"cliff-stop": "cliff", "wheel-drop-stop": "wheel-drop"}
 #: Wheel base of a Create 2 (mm): turns its wheel speed into a turning rate.
 WHEEL_BASE_MM = 235.0
 
@@ -100,6 +104,15 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
                 self._enter("hold", hold, now)
             base.stop()
             return Status.RUNNING
+        passed = self._passed_hazard(events)
+        if passed is not None:
+            # the driver stopped the wheels for a cliff or a wheel drop that cleared before
+            # this tick (a frame or two over an edge, a wheel that bounced): the robot was
+            # there all the same, and the task's next command would drive on from it
+            reason, detail = passed
+            self._enter("reverse", reason, now, detail=f"{detail}, cleared before the tick")
+            self._begin_reverse(now)
+            return self._recover(base, now)
         if self._phase == "hold":
             # the hazard cleared: after a bump, cliff or wheel drop back off first, even when
             # the hold that just ended was a stall in the middle of that recovery
@@ -129,6 +142,16 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             return "cliff"
         if self._phase == "hold" and self._reason == "bumper-held" and state.bumped:
             return "bumper-held"
+        return None
+
+    @staticmethod
+    def _passed_hazard(events: list[tuple[RoombaEvent, bool]]) -> tuple[str, str] | None:
+        """The first cliff or wheel drop the driver stopped for since the last tick, as
+        (reason, detail); the hold above has already dealt with one still present."""
+        for event, _ in events:
+            reason = _STOP_REASONS.get(event.kind)
+            if reason is not None:
+                return reason, event.detail
         return None
 
     def _bump(self, base: Any, events: list[tuple[RoombaEvent, bool]]) -> str | None:

@@ -3,8 +3,9 @@
 The paper's one attribute, and a proxy for room size: in a big room the robot drives far before
 it reaches a wall, in a small or crowded one it bumps soon. One sample is the mean of three
 successful runs, as in the paper. A run drives straight ahead in a random direction until the
-bumper is pressed or the front light-bump sensors say an obstacle is close; after each run,
-the last included, the robot backs off and turns away by a random angle. (Ending against the
+bumper is pressed (or was, between two ticks: the driver's bump stop says so) or the front
+light-bump sensors say an obstacle is close; after each run, the last included, the robot
+backs off and turns away by a random angle. (Ending against the
 wall left whatever came next, a performance above all, to drive its first move into it: the
 safety guard broke off the show, and the person watched it again from the start.) A run
 that meets nothing within the time limit counts as the limit: a room too big to cross is a
@@ -90,14 +91,23 @@ class TimeOfDrive:
         self.times: list[float] = []
         self._attempts = 0
         self._drove = False
+        # when the driver last stopped the wheels for a bump during this run (None: not yet)
+        self._bump_stop_at: float | None = None
+        self._unsubscribe: Any = None
 
     # ---- the sampler protocol ----------------------------------------------------------
 
     def start(self, robot: Any, clock: Clock) -> None:
+        self._stop_listening()
         self._base = robot.base
         self._clock = clock
         self.times = []
         self._attempts = 0
+        # a bumper touched and let go between two ticks shows in no frame the tick sees, but
+        # the driver stopped the wheels for it: the run met something all the same
+        add_listener = getattr(self._base, "add_listener", None)
+        if add_listener is not None:
+            self._unsubscribe = add_listener(self._on_base_event)
         # the first run heads off in a random direction from wherever the robot stands
         self._begin_turn(self._rng.uniform(-180.0, 180.0))
 
@@ -119,14 +129,26 @@ class TimeOfDrive:
             log.info("time_of_drive: could not finish backing off after the last run")
             self._phase = "done"
         if self._phase == "done":
+            self._stop_listening()
             self._base.stop()
             return sum(self.times) / len(self.times)
         return None
 
     def cancel(self) -> None:
         self._phase = "idle"
+        self._stop_listening()
         if self._base is not None:
             self._base.stop()
+
+    def _on_base_event(self, event: Any) -> None:
+        # (called from the driver's reader: its thread on the robot, its poll in simulation)
+        if event.kind == "bump-stop" and self._phase == "drive":
+            self._bump_stop_at = event.time
+
+    def _stop_listening(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
 
     # ---- the phases --------------------------------------------------------------------
 
@@ -159,6 +181,7 @@ class TimeOfDrive:
         self._phase = "drive"
         self._drive_from = now
         self._drove = False  # no forward command sent yet in this run
+        self._bump_stop_at = None
 
     def _obstacle(self) -> str | None:
         state = self._base.state
@@ -174,6 +197,10 @@ class TimeOfDrive:
     def _drive(self, now: float) -> None:
         elapsed = now - self._drive_from
         why = self._obstacle()
+        stopped_at = self._bump_stop_at
+        if why is None and stopped_at is not None:
+            why = "bump"  # (the bumper was let go again before this tick)
+            elapsed = max(0.0, min(elapsed, stopped_at - self._drive_from))
         if why is not None or elapsed >= self.time_limit_s:
             self._base.stop()
             if why is None:

@@ -370,3 +370,105 @@ def test_a_bumper_held_down_is_held_for_not_backed_off_from_again_and_again(tmp_
         assert rt.run(until=lambda r: statuses(r)["Ask which fitted"] == "RUNNING") == "until"
     finally:
         rt.close()
+
+
+def _stream_runtime(tmp_path):
+    """A runtime that reads the robot as a real one is read: a frame every 15 ms."""
+    config = quick_config(0)
+    config = dataclasses.replace(config, robot=dataclasses.replace(config.robot, sensing="stream"))
+    return open_runtime(tmp_path, "train", room="6x5", config=config)
+
+
+def _between_ticks(rt, on, off):
+    """``on`` 30 ms into the next tick, ``off`` 30 ms later, then the tick (its poll reads the
+    frames of both, after the tree's tick), and the next tick: the hazard is over before the
+    tree sees a frame of it."""
+    rt.clock.advance(0.03)
+    on(rt)
+    rt.clock.advance(0.03)
+    off(rt)
+    saved = rt.tick_s
+    rt.tick_s = 0.04  # (the rest of the tick's 0.1 s)
+    try:
+        rt.step()
+    finally:
+        rt.tick_s = saved
+    rt.step()
+
+
+def _forward(rt, names):
+    def going(r):
+        tip = r.root.tip()
+        left, right = r.robot.base.commanded
+        return tip is not None and tip.name.startswith(names) and left > 0 and right > 0
+
+    assert rt.run(until=going, seconds=900, handle_signals=False) == "until"
+
+
+@pytest.mark.parametrize(
+    ("reason", "on", "off"),
+    [
+        pytest.param(
+            "cliff",
+            lambda r: r.robot.sim.roomba.set_cliff("front_left"),
+            lambda r: r.robot.sim.roomba.set_cliff("front_left", False),
+            id="cliff",
+        ),
+        pytest.param(
+            "wheel-drop",
+            lambda r: r.robot.sim.roomba.set_wheel_drop("left"),
+            lambda r: r.robot.sim.roomba.set_wheel_drop("left", False),
+            id="wheel drop",
+        ),
+    ],
+)
+def test_a_cliff_or_drop_over_before_the_tick_is_still_backed_off_from(tmp_path, reason, on, off):
+    """The driver stops the wheels for it; the guard must not let the show drive on from the
+    edge at the next tick, but pre-empt it, back off and turn away first."""
+    rt = _stream_runtime(tmp_path)
+    try:
+        _forward(rt, PERFORMING)
+        sim = rt.robot.sim.roomba
+        guard = _guard(rt)
+        _between_ticks(rt, on, off)
+        assert any(e.kind == f"{reason}-stop" for e in rt.robot.base.events)
+        now = statuses(rt)
+        assert now["Safety guard"] == "RUNNING" and guard.handled.get(reason) == 1
+        assert now["Perform first"] != "RUNNING" and now["Perform second"] != "RUNNING"
+        heard = []
+        for _ in range(5):
+            heard.append(sim.wheel_velocities)
+            rt.step()
+        assert all(left <= 0 and right <= 0 for left, right in heard)  # nothing forward
+        assert any(left < 0 and right < 0 for left, right in heard)  # it backed off
+        assert rt.run(until=lambda r: guard.phase == "clear", seconds=30) == "until"
+    finally:
+        rt.close()
+
+
+def test_a_bump_over_before_the_tick_ends_a_time_of_drive_run_which_backs_off(tmp_path):
+    """A light touch during a measurement: the driver stops the wheels; the sampler, whose
+    business bumps are while it measures, must time the run to it and back off, not drive
+    on into what it touched."""
+    rt = _stream_runtime(tmp_path)
+    try:
+        _forward(rt, ("Measure",))
+        sampler = next(a.sampler for a in rt.services.attributes if a.name == "time_of_drive")
+        runs = len(sampler.times)
+        began = sampler._drive_from
+        _between_ticks(
+            rt,
+            lambda r: r.robot.sim.roomba.set_bump("left"),
+            lambda r: r.robot.sim.roomba.set_bump("left", False),
+        )
+        stop = next(e for e in reversed(rt.robot.base.events) if e.kind == "bump-stop")
+        assert len(sampler.times) == runs + 1
+        assert sampler.times[-1] == pytest.approx(stop.time - began)
+        heard = []
+        for _ in range(5):
+            heard.append(rt.robot.sim.roomba.wheel_velocities)
+            rt.step()
+        assert all(left <= 0 and right <= 0 for left, right in heard)
+        assert any(left < 0 and right < 0 for left, right in heard)
+    finally:
+        rt.close()

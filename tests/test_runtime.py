@@ -166,6 +166,47 @@ def test_sigint_stops_the_robot_and_closes_the_store(tmp_path):
         assert store.has_map()
 
 
+@pytest.mark.skipif(not hasattr(signal, "SIGTSTP"), reason="no job control signals here")
+def test_ctrl_z_stops_the_robot_before_the_process_is_suspended(tmp_path, monkeypatch):
+    """The Open Interface has no timeout: suspended as it drove, the robot would drive on.
+    (The suspension itself, SIGSTOP, is recorded instead of sent: it would stop pytest.)"""
+    import app.runtime
+
+    rt = open_runtime(tmp_path, "train")
+    sim = rt.robot.sim.roomba
+    suspended: list[tuple[int, int]] = []
+    real_kill = os.kill
+
+    def kill(pid, signo):
+        if pid == os.getpid() and signo == signal.SIGSTOP:
+            suspended.append(sim.wheel_velocities)  # what the robot runs while suspended
+            return
+        real_kill(pid, signo)
+
+    monkeypatch.setattr(app.runtime.os, "kill", kill)
+
+    def not_handled(signo, frame):  # (so that a runtime that lets it through fails, not hangs)
+        suspended.append(("SIGTSTP reached the default", sim.wheel_velocities))
+
+    previous = signal.signal(signal.SIGTSTP, not_handled)
+    sent = []
+
+    def ctrl_z_while_driving(r):
+        left, right = sim.wheel_velocities
+        if (left or right) and not sent:
+            sent.append((left, right))
+            signal.raise_signal(signal.SIGTSTP)
+        return bool(suspended) and r.robot.base.commanded != (0, 0)  # and then going on
+
+    try:
+        rt.run(until=ctrl_z_while_driving, seconds=600)
+        assert signal.getsignal(signal.SIGTSTP) is not_handled  # put back after the run
+    finally:
+        rt.close()
+        signal.signal(signal.SIGTSTP, previous)
+    assert sent and suspended == [(0, 0)]
+
+
 def test_tick_statistics_and_transition_log(tmp_path):
     rt = open_runtime(tmp_path, "explore", people=0)
     try:
