@@ -18,7 +18,8 @@ count the OpenCV threads of a face search, which are the app's work):
   ticked), and one whose **every node is ticked** every tick (sequences of succeeding
   leaves, the last one running);
 * the **machine's pace**: a plain 8-node tree (a sequence of six succeeding leaves and a
-  running one), the tree ../shared/DESIGN.md measured at about 50 µs a tick
+  running one), which the project's design notes (outside this repository) measured at
+  about 50 µs a tick on the development VM
   (:data:`REFERENCE_PLAIN_8_US`), ticked in the same blocks. This VM's speed swings by a
   factor of up to two within the hour (other tenants), which moves every absolute figure but
   hardly the ratios; the speed scaled to the reference machine's pace says what the same
@@ -41,7 +42,8 @@ from app.config import Config
 from app.runtime import Runtime
 from app.sim.world import SimWorld
 
-#: CPU µs per tick of a plain 8-node py_trees tree on the machine ../shared/DESIGN.md describes.
+#: CPU µs per tick of a plain 8-node py_trees tree on the development VM, as the project's
+#: design notes measured it: the reference pace every speed is scaled to.
 REFERENCE_PLAIN_8_US = 50.0
 
 
@@ -293,7 +295,7 @@ def report(b: TreeBench) -> str:
             f"  speed: {b.speed:.0f} simulated seconds per wall-clock second (target >= 1000x); "
             f"{b.cpu_speed:.0f} per CPU second",
             f"  machine's pace: a plain 8-node tree ticks in {b.plain_8_us:.1f} µs here "
-            f"({REFERENCE_PLAIN_8_US:.0f} µs in DESIGN.md); at that pace the speed would be "
+            f"(the reference pace: {REFERENCE_PLAIN_8_US:.0f} µs); at that pace the speed would be "
             f"{b.reference_speed:.0f}x",
         ]
     )

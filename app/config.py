@@ -265,6 +265,16 @@ class RobotConfig:
     sensing: str = field(default="auto", metadata=_opt(choices=("auto", "stream", "query")))
     sim: RobotSimConfig = field(default_factory=RobotSimConfig)
 
+    def __post_init__(self) -> None:
+        # (the real robot runs on the monotonic clock: said here, so that the config check,
+        # affecta doctor and every command refuse it before anything opens the port)
+        if self.backend == "roomba" and self.sensing == "query":
+            raise ValueError(
+                "sensing = 'query' reads the sensors once per tick, which only a simulation on "
+                "a virtual clock does; the real robot (backend = 'roomba') needs 'stream' or "
+                "'auto'"
+            )
+
 
 @dataclass(frozen=True)
 class VoiceConfig:

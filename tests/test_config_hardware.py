@@ -126,6 +126,10 @@ def test_written_config_reads_back_the_same(tmp_path: Path) -> None:
         ('[robot]\nport = " "\n', "robot.port: must not be empty"),
         ("[robot]\nbrc_wake = 1\n", "robot.brc_wake: expected true or false, got 1"),
         (
+            '[robot]\nbackend = "roomba"\nsensing = "query"\n',
+            "robot: sensing = 'query' reads the sensors once per tick, which only a simulation",
+        ),
+        (
             '[robot]\nbackend = "create3"\n',
             "robot.backend: must be one of sim, roomba; got 'create3'",
         ),
