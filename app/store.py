@@ -183,7 +183,7 @@ def resolve_state_dir(
     if not create:
         return path
     try:
-        path.mkdir(parents=True, exist_ok=True)
+        make_directory(path)
     except OSError as exc:
         raise StoreError(
             f"{path}: cannot create the state directory (from {origin}): {exc.strerror or exc}"
@@ -196,6 +196,24 @@ def resolve_state_dir(
             f"{path}: the state directory (from {origin}) is not writable: {exc.strerror or exc}"
         ) from None
     return path
+
+
+def make_directory(path: Path) -> None:
+    """``path.mkdir(parents=True, exist_ok=True)``, failing with the real reason.
+
+    mkdir says only "File exists" for a name that exists and is not a directory; when that
+    name is a symlink loop or a dangling symlink, ``stat``'s own error (``Too many levels of
+    symbolic links``, ``No such file or directory``) is what the person must fix, so that
+    OSError is raised instead.
+    """
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        try:
+            os.stat(path)
+        except OSError as why:
+            raise why from None
+        raise
 
 
 def store_path(state_dir: str | os.PathLike[str]) -> Path:

@@ -107,6 +107,18 @@ def test_state_dir_that_cannot_be_created_is_a_clear_error(tmp_path):
         resolve_state_dir(str(blocker / "sub"), None)
 
 
+def test_a_state_dir_that_is_a_symlink_loop_is_named_as_one_not_as_file_exists(tmp_path):
+    loop = tmp_path / "loop"
+    loop.symlink_to(tmp_path / "back")
+    (tmp_path / "back").symlink_to(loop)
+    with pytest.raises(StoreError) as info:
+        resolve_state_dir(str(loop), None)
+    assert str(info.value) == (
+        f"{loop}: cannot create the state directory (from --state): "
+        "Too many levels of symbolic links"
+    )
+
+
 def test_store_path_is_affecta_db_in_the_state_dir(tmp_path):
     assert store_path(tmp_path) == tmp_path / "affecta.db"
 
