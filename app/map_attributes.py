@@ -31,7 +31,7 @@ from app.config import Config, ConfigError, config_to_dict
 from app.context_map import ContextMap
 from app.plugins import Plugins
 from app.sampling import DEFAULT_BUDGET_S, Attribute, Unavailable, attribute_of
-from app.store import Store, StoreError, store_path
+from app.store import Store, StoreError, make_directory, store_path
 
 log = logging.getLogger(__name__)
 
@@ -444,7 +444,8 @@ def extend_store(
         raise StoreError(f"no store in {source_dir}")
     if dst.exists() and dst.stat().st_size > 0:
         raise StoreError(f"{target_dir} already holds a store; extend into a new directory")
-    if Path(source_dir).resolve() == Path(target_dir).resolve():
+    # (realpath, not Path.resolve: a symlink loop is for the mkdir below to name, not a crash)
+    if os.path.realpath(source_dir) == os.path.realpath(target_dir):
         raise StoreError("the new state directory must differ from the old one")
     with Store.open(src, create=False, readonly=True) as store:
         if not store.has_map():
@@ -456,7 +457,12 @@ def extend_store(
         at = insertion_index(extended.attributes, a.map_dimensions, expected)
         draw = None if seed is None else seed + i
         extended = extend_map(extended, a.map_dimensions, a.weight, fill, index=at, seed=draw)
-    Path(target_dir).mkdir(parents=True, exist_ok=True)
+    try:
+        make_directory(Path(target_dir))
+    except OSError as exc:  # (a file in its way, under a file, a symlink loop, ...)
+        raise StoreError(
+            f"{target_dir}: cannot make the new state directory ({exc.strerror or exc})"
+        ) from None
     with Store.open(dst) as out:
         out.start_run(
             mode="extend",

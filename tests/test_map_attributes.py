@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -485,3 +487,44 @@ def test_config_show_with_a_state_judges_a_leftover_section_as_a_run_there_would
     )
     assert main(["config", "show", "--config", str(config)]) == 2  # as the run would refuse
     assert "nothing with a weight is measured now" in capsys.readouterr().err
+
+
+def _target_in_the_way(tmp_path, kind):
+    """A ``--to`` that cannot become a state directory, as ``kind`` says."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    if kind == "a file":
+        return blocker, "File exists"
+    if kind == "under a file":
+        return blocker / "sub", "Not a directory"
+    if kind == "the old store itself":
+        return tmp_path / "old" / DB_NAME, "File exists"
+    if kind == "under /proc/self":
+        return Path("/proc/self/x"), "No such file or directory"
+    loop = tmp_path / "loop"
+    loop.symlink_to(tmp_path / "back")
+    (tmp_path / "back").symlink_to(loop)
+    return loop, "Too many levels of symbolic links"
+
+
+@pytest.mark.parametrize(
+    "kind", ["a file", "under a file", "the old store itself", "under /proc/self", "a loop"]
+)
+def test_map_extend_into_a_directory_that_cannot_be_made_is_one_line_and_the_old_store_stays(
+    tmp_path, capsys, kind
+):
+    from app.cli import main
+
+    if kind == "under /proc/self" and not Path("/proc/self").is_dir():
+        pytest.skip("no /proc here")
+    cm = ContextMap(rows=3, cols=3, n_attributes=1, seed=1, attributes=("time_of_drive",))
+    make_state(tmp_path / "old", cm)
+    old_bytes = (tmp_path / "old" / DB_NAME).read_bytes()
+    target, reason = _target_in_the_way(tmp_path, kind)
+    config = tmp_path / "extend.toml"
+    config.write_text("[attributes.audio_level]\nenabled = true\n")
+    assert main(["map", "extend", "--config", str(config), "--state", str(tmp_path / "old"),
+                 "--attribute", "audio_level", "--to", str(target)]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert err == f"affecta: {target}: cannot make the new state directory ({reason})\n"
+    assert (tmp_path / "old" / DB_NAME).read_bytes() == old_bytes
