@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import importlib.resources
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from app.config import TomlError, parse_toml
 from app.hardware.antenna import MAX_RATE_HZ
 from app.hardware.interfaces import EXPRESSIONS, MAX_INTENSITY
 
@@ -164,9 +164,9 @@ def load_behavior_table(path: str | Path | None = None) -> BehaviorTable:
         except (OSError, UnicodeDecodeError) as exc:
             raise BehaviorTableError(f"{source}: cannot read it ({exc})") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise BehaviorTableError(f"{source}: not valid TOML ({exc})") from None
+        data = parse_toml(text)
+    except TomlError as exc:
+        raise BehaviorTableError(f"{source}: {exc}") from None
     return parse_behavior_table(data, source)
 
 

@@ -704,14 +704,31 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read it ({exc.strerror or exc})") from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        data = parse_toml(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise ConfigError(source, "", "not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, "", f"not valid TOML ({exc})") from None
-    except RecursionError:  # tomllib recurses into nested arrays and inline tables
-        raise ConfigError(source, "", "not valid TOML (values nested too deeply)") from None
+    except TomlError as exc:
+        raise ConfigError(source, "", str(exc)) from None
     return config_from_dict(data, source)
+
+
+class TomlError(ValueError):
+    """A text that is not valid TOML; the message says why (``not valid TOML (...)``)."""
+
+
+def parse_toml(text: str) -> dict[str, Any]:
+    """``tomllib.loads``, with every way it refuses a text as one :class:`TomlError`.
+
+    tomllib recurses into nested arrays and inline tables, so a few thousand ``[`` in a row
+    raise RecursionError rather than TOMLDecodeError; every TOML file the app reads (the
+    config, the behaviour table) goes through here so none of them shows that traceback.
+    """
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise TomlError(f"not valid TOML ({exc})") from None
+    except RecursionError:
+        raise TomlError("not valid TOML (values nested too deeply)") from None
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

@@ -183,3 +183,28 @@ def test_a_speed_over_the_robots_limit_is_warned_about(tmp_path, caplog):
 def test_a_missing_file_is_a_clear_error(tmp_path):
     with pytest.raises(BehaviorTableError, match="no such file"):
         load_behavior_table(tmp_path / "nope.toml")
+
+
+def test_a_table_nested_too_deeply_is_a_clear_error_in_every_command_that_reads_it(
+    tmp_path, capsys
+):
+    """tomllib recurses into nested arrays: 5000 ``[`` were a RecursionError traceback in
+    ``affecta tree`` and ``simulate``, and an "unexpected error" in ``doctor``."""
+    from app.cli import main
+    from app.config import load_config
+    from app.doctor import check_behavior_table
+
+    table = tmp_path / "deep.toml"
+    table.write_text("x = " + "[" * 5000 + "]" * 5000)
+    with pytest.raises(BehaviorTableError, match=r"not valid TOML \(values nested too deeply\)"):
+        load_behavior_table(table)
+    config = tmp_path / "affecta.toml"
+    config.write_text('[tree]\nbehaviors_file = "deep.toml"\n')
+    assert main(["tree", "--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        f"affecta: tree.behaviors_file = 'deep.toml': {table}: "
+        "not valid TOML (values nested too deeply)\n"
+    )
+    check = check_behavior_table(load_config(config))
+    assert not check.ok and "nested too deeply" in check.detail
