@@ -179,21 +179,42 @@ def read_transitions(path: str | Path) -> Iterator[Transition]:
         if not line.strip():
             continue
         try:
-            d = json.loads(line.decode("utf-8"))
-            run = d.get("run")
-            yield Transition(
-                int(d["tick"]),
-                float(d["t"]),
-                str(d["node"]),
-                str(d["from"]),
-                str(d["to"]),
-                None if run is None else int(run),
-            )
-        except (ValueError, KeyError, TypeError) as exc:  # (UnicodeDecodeError is a ValueError)
+            yield _parse_transition(line)
+        except ValueError as exc:
             if i == len(lines) and not line.endswith(b"\n"):
                 log.warning("%s: line %d is incomplete (torn write); skipped", p, i)
                 return
             raise ValueError(f"{p}: line {i} is not a transition: {exc}") from None
+
+
+def _parse_transition(line: bytes) -> Transition:
+    """One line of the transition log; ValueError saying why it is not a transition.
+
+    Every way a line can be wrong is a ValueError here, so the reader names the line: a
+    valid JSON line that is not an object (``[1, 2]``) has no ``.get``, a key missing or of
+    the wrong type raises KeyError or TypeError, an infinite tick OverflowError, and
+    thousands of nested brackets RecursionError in json's decoder.
+    """
+    try:
+        d = json.loads(line.decode("utf-8"))  # (UnicodeDecodeError is a ValueError)
+    except RecursionError:
+        raise ValueError("values nested too deeply") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"expected a JSON object, got {type(d).__name__}")
+    try:
+        run = d.get("run")
+        return Transition(
+            int(d["tick"]),
+            float(d["t"]),
+            str(d["node"]),
+            str(d["from"]),
+            str(d["to"]),
+            None if run is None else int(run),
+        )
+    except KeyError as exc:
+        raise ValueError(f"no {exc} in it") from None
+    except (TypeError, OverflowError) as exc:
+        raise ValueError(str(exc)) from None
 
 
 def open_log_for_append(path: Path) -> IO[str]:

@@ -291,6 +291,30 @@ def test_a_transition_line_that_is_not_text_is_named(tmp_path):
         list(read_transitions(tmp_path))
 
 
+GOOD_LINE = '{"tick": 1, "t": 0.0, "node": "a", "from": "INVALID", "to": "RUNNING"}'
+
+
+@pytest.mark.parametrize(
+    ("bad", "why"),
+    [
+        ("[1, 2]", "expected a JSON object, got list"),
+        ('"x"', "expected a JSON object, got str"),
+        ("[" * 5000 + "]" * 5000, "values nested too deeply"),
+        ('{"tick": Infinity, "t": 0, "node": "a", "from": "b", "to": "c"}', "infinity"),
+    ],
+    ids=["array", "string", "nested", "infinite-tick"],
+)
+def test_a_line_of_valid_json_that_is_not_a_record_is_named_by_status(tmp_path, capsys, bad, why):
+    """``[1,2]`` was an AttributeError traceback and thousands of ``[`` a RecursionError."""
+    from app.cli import main
+
+    (tmp_path / "transitions.jsonl").write_text(f"{GOOD_LINE}\n{bad}\n{GOOD_LINE}\n")
+    assert main(["status", "--state", str(tmp_path), "--transitions"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"affecta: {tmp_path / 'transitions.jsonl'}: line 2 is not a transition")
+    assert why in err and err.count("\n") == 1
+
+
 def test_a_refused_start_records_no_run(tmp_path):
     import dataclasses
 
