@@ -221,7 +221,9 @@ def open_log_for_append(path: Path) -> IO[str]:
     """``path`` opened to append lines, a torn last line (a kill mid-write) cut off first.
 
     Appending after a torn line would glue the next run's first record onto it, losing that
-    record and leaving a bad line in the middle of the log, which no reader skips.
+    record and leaving a bad line in the middle of the log, which no reader skips. A last
+    line that lacks only its newline (an editor saved the file without one) is a whole
+    record: it gets its newline and is kept.
     """
     try:
         with path.open("r+b") as f:
@@ -231,15 +233,24 @@ def open_log_for_append(path: Path) -> IO[str]:
             tail = f.read(block)
             if tail and not tail.endswith(b"\n"):
                 cut = tail.rfind(b"\n")
-                if cut >= 0 or block == size:
+                if (cut >= 0 or block == size) and not _is_transition(tail[cut + 1 :]):
                     keep = size - block + cut + 1
                     log.warning("%s: cutting off a torn last line (%d bytes)", path, size - keep)
                     f.truncate(keep)
-                else:  # a "line" of more than 64 KB is not ours: keep it, start a new one
+                else:  # a whole record, or a "line" of over 64 KB (not ours): keep it
                     f.write(b"\n")
     except FileNotFoundError:
         pass
     return path.open("a", encoding="utf-8")
+
+
+def _is_transition(line: bytes) -> bool:
+    """Whether ``line`` is a whole record (a torn write never is: it lacks the closing brace)."""
+    try:
+        _parse_transition(line)
+    except ValueError:
+        return False
+    return True
 
 
 def _open_transition_log(path: Path) -> IO[str]:

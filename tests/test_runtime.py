@@ -315,6 +315,22 @@ def test_a_line_of_valid_json_that_is_not_a_record_is_named_by_status(tmp_path, 
     assert why in err and err.count("\n") == 1
 
 
+def test_a_whole_last_record_without_its_newline_is_kept_when_the_next_run_appends(tmp_path):
+    """Only a torn last line (it does not parse) is cut off: a record an editor saved without
+    its final newline is the log's, and the next run's records start on a line of their own."""
+    from app.runtime import open_log_for_append
+
+    log_file = tmp_path / "transitions.jsonl"
+    log_file.write_text(f"{GOOD_LINE}\n{GOOD_LINE.replace('1', '2', 1)}")
+    with open_log_for_append(log_file) as f:
+        f.write(GOOD_LINE.replace("1", "3", 1) + "\n")
+    assert [t.tick for t in read_transitions(tmp_path)] == [1, 2, 3]
+    log_file.write_text(GOOD_LINE)  # (the whole file one record, no newline)
+    with open_log_for_append(log_file) as f:
+        f.write(GOOD_LINE + "\n")
+    assert [t.tick for t in read_transitions(tmp_path)] == [1, 1]
+
+
 def test_a_refused_start_records_no_run(tmp_path):
     import dataclasses
 
