@@ -42,11 +42,24 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def directory_value(text: str) -> str:
+    """argparse ``type`` of a directory option (``--state``, ``--to``, ``--out``): not empty.
+
+    ``Path("")`` is the current directory, so an empty value (an unset shell variable, say)
+    would put a store or a report there, or fall back to another state directory, without
+    a word.
+    """
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must not be empty (give a directory)")
+    return text
+
+
 def add_state_option(parser: argparse.ArgumentParser, required: bool = False) -> None:
     """The ``--state DIR`` option (else ``$AFFECTA_STATE_DIR``, else the config's, else the
     user state dir: :func:`app.store.resolve_state_dir`)."""
     parser.add_argument(
         "--state",
+        type=directory_value,
         metavar="DIR",
         required=required,
         help="state directory holding the robot's store (default: $AFFECTA_STATE_DIR, else "

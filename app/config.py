@@ -41,6 +41,10 @@ class ConfigError(ValueError):
 Check = Callable[[Any], "str | None"]
 
 
+def _not_blank(value: Any) -> str | None:
+    return None if value.strip() else "must not be empty"
+
+
 def _positive(value: Any) -> str | None:
     return None if value > 0 else f"must be > 0, got {value!r}"
 
@@ -168,7 +172,8 @@ class LearningConfig:
 class StoreConfig:
     """Where the durable store lives (overridden by ``--state`` and ``$AFFECTA_STATE_DIR``)."""
 
-    state_dir: str | None = None
+    #: None: the platform's user state directory. "" is refused, not taken to mean that.
+    state_dir: str | None = field(default=None, metadata=_opt(_not_blank))
     #: Write a map snapshot every this many map changes (the log alone can rebuild the map).
     snapshot_every: int = field(default=50, metadata=_opt(_positive))
 
@@ -207,10 +212,6 @@ def _in_range(low: float, high: float) -> Check:
         return None if low <= value <= high else f"must be in {low:g}..{high:g}, got {value!r}"
 
     return check
-
-
-def _not_blank(value: Any) -> str | None:
-    return None if value.strip() else "must not be empty"
 
 
 def _device(value: Any) -> str | None:

@@ -164,16 +164,18 @@ def resolve_state_dir(
     With ``create`` (the default) the directory is made if missing and checked to be writable,
     so a bad location fails here with a clear message, not at the first vote.
     """
-    if cli_state:
+    if cli_state is not None:
         chosen, origin = cli_state, "--state"
-    elif os.environ.get(STATE_ENV):
+    elif os.environ.get(STATE_ENV):  # (an empty variable is an unset one, as in the shell)
         chosen, origin = os.environ[STATE_ENV], f"${STATE_ENV}"
-    elif config_state_dir:
+    elif config_state_dir is not None:
         chosen, origin = config_state_dir, "config store.state_dir"
     else:
         import platformdirs
 
         chosen, origin = platformdirs.user_state_dir("affecta"), "the user state directory"
+    if not chosen.strip():  # ("" is the current directory: never a silent stand-in)
+        raise StoreError(f"{origin}: must not be empty (give a state directory)")
     path = Path(chosen).expanduser()
     if path.exists() and not path.is_dir():
         hint = " (give the directory that holds it)" if path.name == DB_NAME else ""

@@ -32,6 +32,8 @@ from app.testing import open_runtime
         ({"web": {"stream_timeout_s": 0.5}}, "web.stream_timeout_s"),
         ({"web": {"stream_timeout_s": "20"}}, "web.stream_timeout_s"),
         ({"attributes": {"time_of_drive": {"bounds": []}}}, "attributes.time_of_drive.bounds"),
+        ({"store": {"state_dir": ""}}, "store.state_dir"),
+        ({"store": {"state_dir": "  "}}, "store.state_dir"),
     ],
 )
 def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):
@@ -82,6 +84,7 @@ def _runs(state):
             # (the store learned all three: each would be missing, which leaves nothing)
             "attributes: nothing with a weight is measured now: the stored map's audio_level",
         ),
+        ('[store]\nstate_dir = ""\n', "store.state_dir: must not be empty"),
     ],
 )
 def test_simulate_refuses_them_in_one_line_and_records_no_run(tmp_path, capsys, toml, message):
@@ -112,6 +115,35 @@ def test_bad_seeds_and_lengths_on_the_command_line_are_usage_errors(
         main([*argv, "--state" if argv[0] == "simulate" else "--out", str(tmp_path / "x")])
     assert info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [
+        (["simulate", "--state", "", "--minutes", "1", "--no-web", "--quiet"], "--state"),
+        (["status", "--state", ""], "--state"),
+        (["map", "extend", "--attribute", "audio_level", "--to", ""], "--to"),
+        (["map", "extend", "--state", "", "--attribute", "audio_level", "--to", "x"], "--state"),
+        (["report", "--out", ""], "--out"),
+        (["report", "--state", "", "--out", "x"], "--state"),
+        (["experiment", "--out", "", "--jobs", "1"], "--out"),
+        (["plugins", "--state", ""], "--state"),
+        (["config", "show", "--state", ""], "--state"),
+    ],
+)
+def test_an_empty_directory_option_is_refused_not_replaced_by_another(
+    tmp_path, capsys, monkeypatch, argv, option
+):
+    """``Path("")`` is the current directory, and an empty ``--state`` fell back to the next
+    state directory in line (the user's own): each wrote or read where nobody asked."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert f"argument {option}: must not be empty" in capsys.readouterr().err
+    assert not any(cwd.iterdir()) and not (tmp_path / "state").exists()
 
 
 def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):

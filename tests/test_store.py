@@ -107,6 +107,16 @@ def test_state_dir_that_cannot_be_created_is_a_clear_error(tmp_path):
         resolve_state_dir(str(blocker / "sub"), None)
 
 
+def test_an_empty_state_dir_is_refused_not_replaced_by_the_next_in_line(tmp_path, monkeypatch):
+    with pytest.raises(StoreError, match=r"^--state: must not be empty"):
+        resolve_state_dir("", str(tmp_path / "cfg"))
+    assert not (tmp_path / "cfg").exists()
+    # (refused before any fallback: the user's own state directory is never looked at)
+    monkeypatch.delenv(STATE_ENV)
+    with pytest.raises(StoreError, match=r"^config store.state_dir: must not be empty"):
+        resolve_state_dir(None, " ", create=False)
+
+
 def test_a_state_dir_that_is_a_symlink_loop_is_named_as_one_not_as_file_exists(tmp_path):
     loop = tmp_path / "loop"
     loop.symlink_to(tmp_path / "back")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from app.cli import UserError, add_config_option, seed_value
+from app.cli import UserError, add_config_option, directory_value, seed_value
 from app.commands._common import config_from_args, plugins_for_state
 from app.store import StoreError, resolve_state_dir
 
@@ -22,7 +22,10 @@ def register_extend(actions: argparse._SubParsersAction) -> None:
         help="copy the map into a new state dir with a new attribute added (votes kept)",
     )
     extend.add_argument(
-        "--state", metavar="DIR", help="the state directory holding the map (read only)"
+        "--state",
+        type=directory_value,
+        metavar="DIR",
+        help="the state directory holding the map (read only)",
     )
     extend.add_argument(
         "--attribute",
@@ -32,7 +35,11 @@ def register_extend(actions: argparse._SubParsersAction) -> None:
         help="an attribute to add (see affecta plugins); repeat it to add several at once",
     )
     extend.add_argument(
-        "--to", metavar="NEWDIR", required=True, help="a new state directory for the extended map"
+        "--to",
+        type=directory_value,
+        metavar="NEWDIR",
+        required=True,
+        help="a new state directory for the extended map",
     )
     extend.add_argument(
         "--fill",

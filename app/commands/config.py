@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from app.cli import add_config_option
+from app.cli import add_config_option, directory_value
 from app.commands._common import config_from_args, plugins_for_state
 from app.config import config_to_dict, to_toml
 
@@ -18,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     show.add_argument(
         "--state",
+        type=directory_value,
         metavar="DIR",
         help="judge the attribute sections as a run on this state directory would (default: "
         "$AFFECTA_STATE_DIR, else the config's, else the user state dir): a section for an "

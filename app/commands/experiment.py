@@ -16,7 +16,7 @@ import sys
 import time
 from typing import Any
 
-from app.cli import UserError, add_config_option, seed_value
+from app.cli import UserError, add_config_option, directory_value, seed_value
 from app.commands._common import config_from_args
 from app.config import STRATEGY_NAMES
 
@@ -38,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--out",
+        type=directory_value,
         default="affecta-experiment",
         metavar="DIR",
         help="output directory (default: ./affecta-experiment)",

@@ -13,7 +13,7 @@ import json
 import sys
 from typing import TYPE_CHECKING
 
-from app.cli import add_config_option
+from app.cli import add_config_option, directory_value
 from app.commands._common import config_from_args, plugins_for_state
 
 if TYPE_CHECKING:
@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_option(parser)
     parser.add_argument(
         "--state",
+        type=directory_value,
         metavar="DIR",
         help="judge [attributes.NAME] sections against this state directory's stored map, as "
         "a run there would (default: $AFFECTA_STATE_DIR, else the config's, else the user's)",

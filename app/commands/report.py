@@ -17,7 +17,7 @@ import re
 import sys
 from pathlib import Path
 
-from app.cli import UserError, add_config_option, add_state_option
+from app.cli import UserError, add_config_option, add_state_option, directory_value
 from app.commands._common import config_from_args, strategy_for_store
 from app.store import StoreError, resolve_state_dir, store_path
 
@@ -31,7 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_state_option(p)
     add_config_option(p)
-    p.add_argument("--out", required=True, metavar="DIR", help="directory to write to")
+    p.add_argument(
+        "--out", type=directory_value, required=True, metavar="DIR", help="directory to write to"
+    )
     p.add_argument(
         "--validation",
         metavar="K/N",
