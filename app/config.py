@@ -524,12 +524,25 @@ class RuntimeConfig:
     seed: int | None = field(default=None, metadata=_opt(_seed))
 
 
+#: Most people one simulation brings (``[sim] people``, ``--people``): each is drawn up front.
+MAX_SIM_PEOPLE = 10000
+#: Longest simulation in simulated minutes (a year): far more than any study simulates, and a
+#: typo such as 1e308 would otherwise be accepted and run without end.
+MAX_SIM_MINUTES = 525600.0
+
+
+def _sim_minutes(value: Any) -> str | None:
+    if 0 < value <= MAX_SIM_MINUTES:
+        return None
+    return f"must be > 0 and at most {MAX_SIM_MINUTES:g} (a simulated year), got {value!r}"
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """``[sim]``: the simulated world's people (``affecta simulate``)."""
 
     #: People who come, one after another, during a simulation.
-    people: int = field(default=3, metadata=_opt(_in_range(0, 10000)))
+    people: int = field(default=3, metadata=_opt(_in_range(0, MAX_SIM_PEOPLE)))
     #: Mean stay of a person, seconds (the paper: about ten minutes).
     stay_s: float = field(default=600.0, metadata=_opt(_positive))
     #: Mean wait between one person leaving and the next arriving, seconds.
@@ -537,7 +550,7 @@ class SimConfig:
     #: Share of people who never answer (exercises "no vote").
     no_answer: float = field(default=0.0, metadata=_opt(_probability))
     #: Length of ``affecta simulate`` in simulated minutes.
-    minutes: float = field(default=30.0, metadata=_opt(_positive))
+    minutes: float = field(default=30.0, metadata=_opt(_sim_minutes))
     #: Seed of the people (arrivals, preferences, votes); None = ``robot.sim.seed``.
     seed: int | None = field(default=None, metadata=_opt(_seed))
 
@@ -676,6 +689,14 @@ def _build(cls: type, data: Mapping[str, Any], source: str, prefix: str) -> Any:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
         raise ConfigError(source, prefix, str(exc)) from None
+
+
+def setting_problem(cls: type, name: str, value: Any) -> str | None:
+    """What the config's own check of setting ``name`` of section ``cls`` says of ``value``
+    (None: nothing wrong), so a command-line option that overrides a setting is held to the
+    setting's limits, in its words, rather than to a second copy of them."""
+    check = next(f for f in dataclasses.fields(cls) if f.name == name).metadata.get("check")
+    return None if check is None else check(value)
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Config:

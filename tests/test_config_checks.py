@@ -33,6 +33,8 @@ from app.testing import open_runtime
         ({"web": {"stream_timeout_s": "20"}}, "web.stream_timeout_s"),
         ({"attributes": {"time_of_drive": {"bounds": []}}}, "attributes.time_of_drive.bounds"),
         ({"store": {"state_dir": ""}}, "store.state_dir"),
+        ({"sim": {"minutes": 1e308}}, "sim.minutes"),
+        ({"sim": {"minutes": 525601}}, "sim.minutes"),
         ({"store": {"state_dir": "  "}}, "store.state_dir"),
     ],
 )
@@ -144,6 +146,33 @@ def test_an_empty_directory_option_is_refused_not_replaced_by_another(
     assert info.value.code == 2
     assert f"argument {option}: must not be empty" in capsys.readouterr().err
     assert not any(cwd.iterdir()) and not (tmp_path / "state").exists()
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "setting"),
+    [
+        ("--people", "20000", {"people": 20000}),
+        ("--people", "-1", {"people": -1}),
+        ("--minutes", "1e308", {"minutes": 1e308}),
+    ],
+)
+def test_simulate_holds_people_and_minutes_to_the_configs_own_limits(
+    tmp_path, capsys, monkeypatch, option, value, setting
+):
+    """A huge --people hung drawing them, and --minutes 1e308 ran without end: both are
+    refused before the run opens, in the words the config uses for its [sim] setting."""
+    from app.runtime import Runtime
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the run was opened")
+
+    monkeypatch.setattr(Runtime, "open", no_run)
+    argv = ["simulate", "--state", str(tmp_path / "s"), option, value, "--no-web", "--quiet"]
+    assert main(argv) == 2
+    with pytest.raises(ConfigError) as info:
+        config_from_dict({"sim": setting})
+    assert capsys.readouterr().err == f"affecta: {option} {info.value.problem}\n"
+    assert not (tmp_path / "s" / "affecta.db").exists()
 
 
 def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):

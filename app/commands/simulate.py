@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option, positive_number, seed_value
 from app.commands._common import StartupSignals, config_from_args, store_failures_said
-from app.config import STRATEGY_NAMES, Config, parse_room
+from app.config import STRATEGY_NAMES, Config, SimConfig, parse_room, setting_problem
 from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
 
@@ -76,13 +76,16 @@ def simulation_config(config: Config, args: argparse.Namespace) -> Config:
         runtime = dataclasses.replace(runtime, seed=args.seed)
         if map_cfg.seed is None:
             map_cfg = dataclasses.replace(map_cfg, seed=args.seed)
+    # (dataclasses.replace checks nothing: each override is held to its [sim] setting's limits)
     if args.people is not None:
-        if args.people < 0:
-            raise UserError(f"--people must be >= 0, got {args.people}")
+        problem = setting_problem(SimConfig, "people", args.people)
+        if problem:
+            raise UserError(f"--people {problem}")
         sim = dataclasses.replace(sim, people=args.people)
     if args.minutes is not None:
-        if not args.minutes > 0:
-            raise UserError(f"--minutes must be > 0, got {args.minutes}")
+        problem = setting_problem(SimConfig, "minutes", args.minutes)
+        if problem:
+            raise UserError(f"--minutes {problem}")
         sim = dataclasses.replace(sim, minutes=args.minutes)
     learning = config.learning
     if args.strategy is not None:
