@@ -448,6 +448,7 @@ def extend_store(
     if os.path.realpath(source_dir) == os.path.realpath(target_dir):
         raise StoreError("the new state directory must differ from the old one")
     with Store.open(src, create=False, readonly=True) as store:
+        store.check_initial_snapshot()  # (damaged, which "no map yet" would hide)
         if not store.has_map():
             raise StoreError(f"the store {src} holds no map yet: nothing to extend")
         cm = store.latest_map()

@@ -94,6 +94,7 @@ class Memory:
         ``StoreConfig.snapshot_every``.
         """
         expected = new_map_factory()
+        store.check_initial_snapshot()
         if store.has_map():
             cm = store.latest_map()
             differences = map_differences(cm, expected)
@@ -106,8 +107,6 @@ class Memory:
             since = store.events_since_snapshot()
             log.info("resumed map from %s (%d events after the last snapshot)", store.path, since)
         else:
-            if store.last_event_seq() != 0:
-                raise StoreError(f"{store.path}: damaged: map events but no initial snapshot")
             cm = expected
             store.add_snapshot(cm, wall=wall())
             since = 0

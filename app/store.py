@@ -804,6 +804,17 @@ class Store:
         """Whether a map (an initial snapshot) has been stored."""
         return bool(self._query("SELECT EXISTS(SELECT 1 FROM snapshots)")[0][0])
 
+    def check_initial_snapshot(self) -> None:
+        """Refuse (StoreError) a store that has map events but no initial snapshot.
+
+        Such a store is damaged, not new: its events cannot be replayed onto any map. Every
+        reader that takes "no snapshot" for "no map yet" asks this first, so a run does not
+        start a fresh map over the events and ``map show`` or ``report`` does not say "no map
+        yet" of a map that was learned.
+        """
+        if not self.has_map() and self.last_event_seq() != 0:
+            raise StoreError(f"{self.path}: damaged: map events but no initial snapshot")
+
     def _last_seq(self) -> int:
         with self._errors("cannot read"):
             row = self._conn.execute("SELECT COALESCE(MAX(seq), 0) FROM map_events").fetchone()

@@ -162,3 +162,27 @@ def test_show_uses_the_prior_the_store_learned_with(tmp_path, capsys):
     assert main(["map", "show", "--state", str(state)]) == 0  # the default config: Beta(1, 1)
     lines = capsys.readouterr().out.splitlines()
     assert grid_after(lines, "best behaviour per node", rows=3)[1][1] == str(picks[(5.0, 5.0)])
+
+
+def test_a_store_whose_snapshots_are_gone_is_damaged_to_show_report_and_extend(tmp_path, capsys):
+    """Map events with no initial snapshot: simulate refused the store as damaged while
+    ``map show``, ``report`` and ``map extend`` said it held no map yet."""
+    import sqlite3
+
+    state = tmp_path / "robot"
+    with make_store(state) as memory:
+        memory.record_interaction((1, 2), (3, 1), 3, source="sim", strategy="paper")
+    with sqlite3.connect(state / DB_NAME) as db:
+        db.execute("DELETE FROM snapshots")
+    db.close()
+    damaged = f"affecta: {state / DB_NAME}: damaged: map events but no initial snapshot\n"
+    assert main(["map", "show", "--state", str(state)]) == 2
+    assert capsys.readouterr().err == damaged
+    assert main(["report", "--state", str(state), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err == damaged
+    config = tmp_path / "extend.toml"
+    config.write_text("[attributes.audio_level]\nenabled = true\n")
+    argv = ["map", "extend", "--config", str(config), "--state", str(state),
+            "--attribute", "audio_level", "--to", str(tmp_path / "new")]  # fmt: skip
+    assert main(argv) == 2
+    assert capsys.readouterr().err == damaged

@@ -45,6 +45,7 @@ def _show(args: argparse.Namespace) -> int:
         raise UserError(f"no store in {state_dir} (run affecta simulate --state {state_dir} first)")
     try:
         with Store.open(path, create=False, readonly=True) as store:
+            store.check_initial_snapshot()  # (damaged, which "no map yet" would hide)
             if not store.has_map():
                 raise UserError(f"the store {path} holds no map yet")
             cm = store.latest_map()

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from app.cli import UserError, add_config_option, add_state_option, directory_value
 from app.commands._common import config_from_args, strategy_for_store
-from app.store import StoreError, resolve_state_dir, store_path
+from app.store import Store, StoreError, resolve_state_dir, store_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,6 +69,9 @@ def _report(args: argparse.Namespace) -> int:
     if not store_path(state).exists():
         raise UserError(f"{state}: no store here (run the robot or `affecta simulate` first)")
     try:
+        # write_store_report would say "no map yet" of a store whose snapshots are gone
+        with Store.open(store_path(state), create=False, readonly=True) as store:
+            store.check_initial_snapshot()
         summary = write_store_report(
             state,
             args.out,
