@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import stat
 import tomllib
 import types
 import typing
@@ -720,9 +721,11 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
         return Config()
     source = str(resolved)
     try:
-        raw = resolved.read_bytes()
+        raw = read_regular_file(resolved)
     except FileNotFoundError:
         raise ConfigError(source, "", "no such file") from None
+    except NotARegularFile:
+        raise ConfigError(source, "", "not a regular file") from None
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read it ({exc.strerror or exc})") from None
     try:
@@ -732,6 +735,22 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
     except TomlError as exc:
         raise ConfigError(source, "", str(exc)) from None
     return config_from_dict(data, source)
+
+
+class NotARegularFile(OSError):
+    """The path names a device, a FIFO, a directory, ...: not a file to read settings from."""
+
+
+def read_regular_file(path: Path) -> bytes:
+    """The bytes of ``path``, which must be a regular file (a symlink to one is fine).
+
+    Anything else is refused before it is opened: ``/dev/zero`` would be read without end
+    and opening a FIFO blocks until something writes to it, so ``AFFECTA_CONFIG`` naming
+    either hung the command.
+    """
+    if not stat.S_ISREG(path.stat().st_mode):
+        raise NotARegularFile(f"{path}: not a regular file")
+    return path.read_bytes()
 
 
 class TomlError(ValueError):

@@ -175,6 +175,35 @@ def test_simulate_holds_people_and_minutes_to_the_configs_own_limits(
     assert not (tmp_path / "s" / "affecta.db").exists()
 
 
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_a_config_that_is_not_a_regular_file_is_refused_not_waited_on(tmp_path, kind):
+    """``AFFECTA_CONFIG=/dev/zero`` read without end and a FIFO blocked the open: both hung.
+    Run in a child with a time limit (and a memory cap, so the old reading of /dev/zero
+    fails fast instead of filling the machine)."""
+    if kind == "fifo":
+        path = tmp_path / "fifo.toml"
+        os.mkfifo(path)
+    else:
+        path = "/dev/zero"
+    cap = "import resource; resource.setrlimit(resource.RLIMIT_DATA, (1 << 30, 1 << 30))\n"
+    code = cap + "import sys\nfrom app.cli import main\nsys.exit(main(['config', 'show']))\n"
+    env = {**os.environ, "AFFECTA_CONFIG": str(path)}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=20
+    )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == f"affecta: config error: {path}: not a regular file\n"
+
+
+def test_a_config_that_is_a_symlink_to_a_file_is_read(tmp_path, capsys, monkeypatch):
+    real = _write(tmp_path, "[map]\nrows = 12\n")
+    link = tmp_path / "link.toml"
+    link.symlink_to(real)
+    monkeypatch.setenv("AFFECTA_CONFIG", str(link))
+    assert main(["config", "show"]) == 0
+    assert "rows = 12" in capsys.readouterr().out
+
+
 def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):
     config = _write(tmp_path, "[attributes.nope]\nweight = 2.0\n")
     assert main(["config", "show", "--config", config]) == 2
