@@ -208,3 +208,26 @@ def test_a_table_nested_too_deeply_is_a_clear_error_in_every_command_that_reads_
     )
     check = check_behavior_table(load_config(config))
     assert not check.ok and "nested too deeply" in check.detail
+
+
+def test_a_table_that_is_a_fifo_is_refused_not_waited_on(tmp_path):
+    """Opening a FIFO blocks until something writes to it: ``affecta tree`` hung. (A child
+    with a time limit, so the old code fails instead of hanging the suite.)"""
+    import os
+    import subprocess
+    import sys
+
+    os.mkfifo(tmp_path / "table.toml")
+    config = tmp_path / "affecta.toml"
+    config.write_text('[tree]\nbehaviors_file = "table.toml"\n')
+    done = subprocess.run(
+        [sys.executable, "-m", "app", "tree", "--config", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == (
+        f"affecta: tree.behaviors_file = 'table.toml': {tmp_path / 'table.toml'}: "
+        "not a regular file\n"
+    )
