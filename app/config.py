@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import stat
 import tomllib
 import types
 import typing
@@ -39,6 +40,10 @@ class ConfigError(ValueError):
 
 
 Check = Callable[[Any], "str | None"]
+
+
+def _not_blank(value: Any) -> str | None:
+    return None if value.strip() else "must not be empty"
 
 
 def _positive(value: Any) -> str | None:
@@ -168,7 +173,8 @@ class LearningConfig:
 class StoreConfig:
     """Where the durable store lives (overridden by ``--state`` and ``$AFFECTA_STATE_DIR``)."""
 
-    state_dir: str | None = None
+    #: None: the platform's user state directory. "" is refused, not taken to mean that.
+    state_dir: str | None = field(default=None, metadata=_opt(_not_blank))
     #: Write a map snapshot every this many map changes (the log alone can rebuild the map).
     snapshot_every: int = field(default=50, metadata=_opt(_positive))
 
@@ -207,10 +213,6 @@ def _in_range(low: float, high: float) -> Check:
         return None if low <= value <= high else f"must be in {low:g}..{high:g}, got {value!r}"
 
     return check
-
-
-def _not_blank(value: Any) -> str | None:
-    return None if value.strip() else "must not be empty"
 
 
 def _device(value: Any) -> str | None:
@@ -533,12 +535,25 @@ class RuntimeConfig:
     seed: int | None = field(default=None, metadata=_opt(_seed))
 
 
+#: Most people one simulation brings (``[sim] people``, ``--people``): each is drawn up front.
+MAX_SIM_PEOPLE = 10000
+#: Longest simulation in simulated minutes (a year): far more than any study simulates, and a
+#: typo such as 1e308 would otherwise be accepted and run without end.
+MAX_SIM_MINUTES = 525600.0
+
+
+def _sim_minutes(value: Any) -> str | None:
+    if 0 < value <= MAX_SIM_MINUTES:
+        return None
+    return f"must be > 0 and at most {MAX_SIM_MINUTES:g} (a simulated year), got {value!r}"
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """``[sim]``: the simulated world's people (``affecta simulate``)."""
 
     #: People who come, one after another, during a simulation.
-    people: int = field(default=3, metadata=_opt(_in_range(0, 10000)))
+    people: int = field(default=3, metadata=_opt(_in_range(0, MAX_SIM_PEOPLE)))
     #: Mean stay of a person, seconds (the paper: about ten minutes).
     stay_s: float = field(default=600.0, metadata=_opt(_positive))
     #: Mean wait between one person leaving and the next arriving, seconds.
@@ -546,7 +561,7 @@ class SimConfig:
     #: Share of people who never answer (exercises "no vote").
     no_answer: float = field(default=0.0, metadata=_opt(_probability))
     #: Length of ``affecta simulate`` in simulated minutes.
-    minutes: float = field(default=30.0, metadata=_opt(_positive))
+    minutes: float = field(default=30.0, metadata=_opt(_sim_minutes))
     #: Seed of the people (arrivals, preferences, votes); None = ``robot.sim.seed``.
     seed: int | None = field(default=None, metadata=_opt(_seed))
 
@@ -687,6 +702,14 @@ def _build(cls: type, data: Mapping[str, Any], source: str, prefix: str) -> Any:
         raise ConfigError(source, prefix, str(exc)) from None
 
 
+def setting_problem(cls: type, name: str, value: Any) -> str | None:
+    """What the config's own check of setting ``name`` of section ``cls`` says of ``value``
+    (None: nothing wrong), so a command-line option that overrides a setting is held to the
+    setting's limits, in its words, rather than to a second copy of them."""
+    check = next(f for f in dataclasses.fields(cls) if f.name == name).metadata.get("check")
+    return None if check is None else check(value)
+
+
 def config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Config:
     """Build a :class:`Config` from a parsed TOML document (checked like a file)."""
     config: Config = _build(Config, data, source, "")
@@ -708,20 +731,55 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
         return Config()
     source = str(resolved)
     try:
-        raw = resolved.read_bytes()
+        raw = read_regular_file(resolved)
     except FileNotFoundError:
         raise ConfigError(source, "", "no such file") from None
+    except NotARegularFile:
+        raise ConfigError(source, "", "not a regular file") from None
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read it ({exc.strerror or exc})") from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        data = parse_toml(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise ConfigError(source, "", "not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, "", f"not valid TOML ({exc})") from None
-    except RecursionError:  # tomllib recurses into nested arrays and inline tables
-        raise ConfigError(source, "", "not valid TOML (values nested too deeply)") from None
+    except TomlError as exc:
+        raise ConfigError(source, "", str(exc)) from None
     return config_from_dict(data, source)
+
+
+class NotARegularFile(OSError):
+    """The path names a device, a FIFO, a directory, ...: not a file to read settings from."""
+
+
+def read_regular_file(path: Path) -> bytes:
+    """The bytes of ``path``, which must be a regular file (a symlink to one is fine).
+
+    Anything else is refused before it is opened: ``/dev/zero`` would be read without end
+    and opening a FIFO blocks until something writes to it, so ``AFFECTA_CONFIG`` naming
+    either hung the command.
+    """
+    if not stat.S_ISREG(path.stat().st_mode):
+        raise NotARegularFile(f"{path}: not a regular file")
+    return path.read_bytes()
+
+
+class TomlError(ValueError):
+    """A text that is not valid TOML; the message says why (``not valid TOML (...)``)."""
+
+
+def parse_toml(text: str) -> dict[str, Any]:
+    """``tomllib.loads``, with every way it refuses a text as one :class:`TomlError`.
+
+    tomllib recurses into nested arrays and inline tables, so a few thousand ``[`` in a row
+    raise RecursionError rather than TOMLDecodeError; every TOML file the app reads (the
+    config, the behaviour table) goes through here so none of them shows that traceback.
+    """
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise TomlError(f"not valid TOML ({exc})") from None
+    except RecursionError:
+        raise TomlError("not valid TOML (values nested too deeply)") from None
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

@@ -179,28 +179,51 @@ def read_transitions(path: str | Path) -> Iterator[Transition]:
         if not line.strip():
             continue
         try:
-            d = json.loads(line.decode("utf-8"))
-            run = d.get("run")
-            yield Transition(
-                int(d["tick"]),
-                float(d["t"]),
-                str(d["node"]),
-                str(d["from"]),
-                str(d["to"]),
-                None if run is None else int(run),
-            )
-        except (ValueError, KeyError, TypeError) as exc:  # (UnicodeDecodeError is a ValueError)
+            yield _parse_transition(line)
+        except ValueError as exc:
             if i == len(lines) and not line.endswith(b"\n"):
                 log.warning("%s: line %d is incomplete (torn write); skipped", p, i)
                 return
             raise ValueError(f"{p}: line {i} is not a transition: {exc}") from None
 
 
+def _parse_transition(line: bytes) -> Transition:
+    """One line of the transition log; ValueError saying why it is not a transition.
+
+    Every way a line can be wrong is a ValueError here, so the reader names the line: a
+    valid JSON line that is not an object (``[1, 2]``) has no ``.get``, a key missing or of
+    the wrong type raises KeyError or TypeError, an infinite tick OverflowError, and
+    thousands of nested brackets RecursionError in json's decoder.
+    """
+    try:
+        d = json.loads(line.decode("utf-8"))  # (UnicodeDecodeError is a ValueError)
+    except RecursionError:
+        raise ValueError("values nested too deeply") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"expected a JSON object, got {type(d).__name__}")
+    try:
+        run = d.get("run")
+        return Transition(
+            int(d["tick"]),
+            float(d["t"]),
+            str(d["node"]),
+            str(d["from"]),
+            str(d["to"]),
+            None if run is None else int(run),
+        )
+    except KeyError as exc:
+        raise ValueError(f"no {exc} in it") from None
+    except (TypeError, OverflowError) as exc:
+        raise ValueError(str(exc)) from None
+
+
 def open_log_for_append(path: Path) -> IO[str]:
     """``path`` opened to append lines, a torn last line (a kill mid-write) cut off first.
 
     Appending after a torn line would glue the next run's first record onto it, losing that
-    record and leaving a bad line in the middle of the log, which no reader skips.
+    record and leaving a bad line in the middle of the log, which no reader skips. A last
+    line that lacks only its newline (an editor saved the file without one) is a whole
+    record: it gets its newline and is kept.
     """
     try:
         with path.open("r+b") as f:
@@ -210,15 +233,24 @@ def open_log_for_append(path: Path) -> IO[str]:
             tail = f.read(block)
             if tail and not tail.endswith(b"\n"):
                 cut = tail.rfind(b"\n")
-                if cut >= 0 or block == size:
+                if (cut >= 0 or block == size) and not _is_transition(tail[cut + 1 :]):
                     keep = size - block + cut + 1
                     log.warning("%s: cutting off a torn last line (%d bytes)", path, size - keep)
                     f.truncate(keep)
-                else:  # a "line" of more than 64 KB is not ours: keep it, start a new one
+                else:  # a whole record, or a "line" of over 64 KB (not ours): keep it
                     f.write(b"\n")
     except FileNotFoundError:
         pass
     return path.open("a", encoding="utf-8")
+
+
+def _is_transition(line: bytes) -> bool:
+    """Whether ``line`` is a whole record (a torn write never is: it lacks the closing brace)."""
+    try:
+        _parse_transition(line)
+    except ValueError:
+        return False
+    return True
 
 
 def _open_transition_log(path: Path) -> IO[str]:

@@ -164,16 +164,18 @@ def resolve_state_dir(
     With ``create`` (the default) the directory is made if missing and checked to be writable,
     so a bad location fails here with a clear message, not at the first vote.
     """
-    if cli_state:
+    if cli_state is not None:
         chosen, origin = cli_state, "--state"
-    elif os.environ.get(STATE_ENV):
+    elif os.environ.get(STATE_ENV):  # (an empty variable is an unset one, as in the shell)
         chosen, origin = os.environ[STATE_ENV], f"${STATE_ENV}"
-    elif config_state_dir:
+    elif config_state_dir is not None:
         chosen, origin = config_state_dir, "config store.state_dir"
     else:
         import platformdirs
 
         chosen, origin = platformdirs.user_state_dir("affecta"), "the user state directory"
+    if not chosen.strip():  # ("" is the current directory: never a silent stand-in)
+        raise StoreError(f"{origin}: must not be empty (give a state directory)")
     path = Path(chosen).expanduser()
     if path.exists() and not path.is_dir():
         hint = " (give the directory that holds it)" if path.name == DB_NAME else ""
@@ -183,7 +185,7 @@ def resolve_state_dir(
     if not create:
         return path
     try:
-        path.mkdir(parents=True, exist_ok=True)
+        make_directory(path)
     except OSError as exc:
         raise StoreError(
             f"{path}: cannot create the state directory (from {origin}): {exc.strerror or exc}"
@@ -196,6 +198,24 @@ def resolve_state_dir(
             f"{path}: the state directory (from {origin}) is not writable: {exc.strerror or exc}"
         ) from None
     return path
+
+
+def make_directory(path: Path) -> None:
+    """``path.mkdir(parents=True, exist_ok=True)``, failing with the real reason.
+
+    mkdir says only "File exists" for a name that exists and is not a directory; when that
+    name is a symlink loop or a dangling symlink, ``stat``'s own error (``Too many levels of
+    symbolic links``, ``No such file or directory``) is what the person must fix, so that
+    OSError is raised instead.
+    """
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        try:
+            os.stat(path)
+        except OSError as why:
+            raise why from None
+        raise
 
 
 def store_path(state_dir: str | os.PathLike[str]) -> Path:
@@ -783,6 +803,17 @@ class Store:
     def has_map(self) -> bool:
         """Whether a map (an initial snapshot) has been stored."""
         return bool(self._query("SELECT EXISTS(SELECT 1 FROM snapshots)")[0][0])
+
+    def check_initial_snapshot(self) -> None:
+        """Refuse (StoreError) a store that has map events but no initial snapshot.
+
+        Such a store is damaged, not new: its events cannot be replayed onto any map. Every
+        reader that takes "no snapshot" for "no map yet" asks this first, so a run does not
+        start a fresh map over the events and ``map show`` or ``report`` does not say "no map
+        yet" of a map that was learned.
+        """
+        if not self.has_map() and self.last_event_seq() != 0:
+            raise StoreError(f"{self.path}: damaged: map events but no initial snapshot")
 
     def _last_seq(self) -> int:
         with self._errors("cannot read"):

@@ -32,6 +32,10 @@ from app.testing import open_runtime
         ({"web": {"stream_timeout_s": 0.5}}, "web.stream_timeout_s"),
         ({"web": {"stream_timeout_s": "20"}}, "web.stream_timeout_s"),
         ({"attributes": {"time_of_drive": {"bounds": []}}}, "attributes.time_of_drive.bounds"),
+        ({"store": {"state_dir": ""}}, "store.state_dir"),
+        ({"sim": {"minutes": 1e308}}, "sim.minutes"),
+        ({"sim": {"minutes": 525601}}, "sim.minutes"),
+        ({"store": {"state_dir": "  "}}, "store.state_dir"),
     ],
 )
 def test_values_no_run_could_use_are_config_errors_naming_the_key(data, key):
@@ -82,6 +86,7 @@ def _runs(state):
             # (the store learned all three: each would be missing, which leaves nothing)
             "attributes: nothing with a weight is measured now: the stored map's audio_level",
         ),
+        ('[store]\nstate_dir = ""\n', "store.state_dir: must not be empty"),
     ],
 )
 def test_simulate_refuses_them_in_one_line_and_records_no_run(tmp_path, capsys, toml, message):
@@ -112,6 +117,91 @@ def test_bad_seeds_and_lengths_on_the_command_line_are_usage_errors(
         main([*argv, "--state" if argv[0] == "simulate" else "--out", str(tmp_path / "x")])
     assert info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [
+        (["simulate", "--state", "", "--minutes", "1", "--no-web", "--quiet"], "--state"),
+        (["status", "--state", ""], "--state"),
+        (["map", "extend", "--attribute", "audio_level", "--to", ""], "--to"),
+        (["map", "extend", "--state", "", "--attribute", "audio_level", "--to", "x"], "--state"),
+        (["report", "--out", ""], "--out"),
+        (["report", "--state", "", "--out", "x"], "--state"),
+        (["experiment", "--out", "", "--jobs", "1"], "--out"),
+        (["plugins", "--state", ""], "--state"),
+        (["config", "show", "--state", ""], "--state"),
+    ],
+)
+def test_an_empty_directory_option_is_refused_not_replaced_by_another(
+    tmp_path, capsys, monkeypatch, argv, option
+):
+    """``Path("")`` is the current directory, and an empty ``--state`` fell back to the next
+    state directory in line (the user's own): each wrote or read where nobody asked."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert f"argument {option}: must not be empty" in capsys.readouterr().err
+    assert not any(cwd.iterdir()) and not (tmp_path / "state").exists()
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "setting"),
+    [
+        ("--people", "20000", {"people": 20000}),
+        ("--people", "-1", {"people": -1}),
+        ("--minutes", "1e308", {"minutes": 1e308}),
+    ],
+)
+def test_simulate_holds_people_and_minutes_to_the_configs_own_limits(
+    tmp_path, capsys, monkeypatch, option, value, setting
+):
+    """A huge --people hung drawing them, and --minutes 1e308 ran without end: both are
+    refused before the run opens, in the words the config uses for its [sim] setting."""
+    from app.runtime import Runtime
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the run was opened")
+
+    monkeypatch.setattr(Runtime, "open", no_run)
+    argv = ["simulate", "--state", str(tmp_path / "s"), option, value, "--no-web", "--quiet"]
+    assert main(argv) == 2
+    with pytest.raises(ConfigError) as info:
+        config_from_dict({"sim": setting})
+    assert capsys.readouterr().err == f"affecta: {option} {info.value.problem}\n"
+    assert not (tmp_path / "s" / "affecta.db").exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_a_config_that_is_not_a_regular_file_is_refused_not_waited_on(tmp_path, kind):
+    """``AFFECTA_CONFIG=/dev/zero`` read without end and a FIFO blocked the open: both hung.
+    Run in a child with a time limit (and a memory cap, so the old reading of /dev/zero
+    fails fast instead of filling the machine)."""
+    if kind == "fifo":
+        path = tmp_path / "fifo.toml"
+        os.mkfifo(path)
+    else:
+        path = "/dev/zero"
+    cap = "import resource; resource.setrlimit(resource.RLIMIT_DATA, (1 << 30, 1 << 30))\n"
+    code = cap + "import sys\nfrom app.cli import main\nsys.exit(main(['config', 'show']))\n"
+    env = {**os.environ, "AFFECTA_CONFIG": str(path)}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=20
+    )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == f"affecta: config error: {path}: not a regular file\n"
+
+
+def test_a_config_that_is_a_symlink_to_a_file_is_read(tmp_path, capsys, monkeypatch):
+    real = _write(tmp_path, "[map]\nrows = 12\n")
+    link = tmp_path / "link.toml"
+    link.symlink_to(real)
+    monkeypatch.setenv("AFFECTA_CONFIG", str(link))
+    assert main(["config", "show"]) == 0
+    assert "rows = 12" in capsys.readouterr().out
 
 
 def test_config_show_refuses_what_a_run_would_refuse(tmp_path, capsys):
