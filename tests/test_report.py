@@ -69,6 +69,14 @@ def test_an_out_that_cannot_be_a_directory_is_one_clear_line(state, tmp_path, wh
     assert blocker.read_text() == "a user's file"
 
 
+def test_an_out_that_is_a_symlink_loop_says_so(state, tmp_path, capsys):
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    assert main(["report", "--state", str(state), "--out", str(loop)]) == 2
+    err = capsys.readouterr().err
+    assert f"{loop}: cannot make it (Too many levels of symbolic links)" in err
+
+
 @pytest.fixture(scope="module")
 def explored(tmp_path_factory):
     """A store of two simulated minutes of exploring: a map, and no vote yet."""

@@ -17,6 +17,8 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from app.store import make_directory  # (a symlink loop's real reason, not "File exists")
+
 log = logging.getLogger(__name__)
 
 
@@ -27,7 +29,7 @@ def output_dir(out: str | Path) -> Path:
     """
     out = Path(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        make_directory(out)
     except FileExistsError:
         raise ValueError(f"{out}: exists and is not a directory") from None
     except OSError as exc:
