@@ -261,6 +261,9 @@ class RobotConfig:
     #: The real robot only: a small guard process stops the wheels if the app is killed
     #: (SIGKILL, a crash) without stopping them itself (app.hardware.stop_guard).
     stop_guard: bool = True
+    #: The guard also stops the wheels when the app's loop has not ticked for this long while
+    #: its process lives on (SIGSTOP, a debugger, a hang in C code).
+    stop_guard_hang_s: float = field(default=1.0, metadata=_opt(_in_range(0.2, 60.0)))
     #: How the driver reads the sensors: "stream" (a checksummed frame every 15 ms, what a
     #: real robot uses), "query" (one Query List per tick: virtual-clock simulation only) or
     #: "auto" (query on a virtual clock, stream otherwise). See app.hardware.roomba.

@@ -39,6 +39,14 @@ def stop_sequence() -> bytes:
     return bytes(PADDING) + _DRIVE_DIRECT_ZERO * 2 + _PAUSE_STREAM + _START
 
 
+def halt_sequence() -> bytes:
+    """Zeros, then the wheels to zero twice, and nothing else: for an app that is still there
+    but has stopped ticking (suspended, hung). Its stream and Safe mode stay as they were, so
+    when its loop comes back the driver finds the robot standing and sends its command again
+    (the robot's reported wheel speeds differ from the command in force)."""
+    return bytes(PADDING) + _DRIVE_DIRECT_ZERO * 2
+
+
 def raw_port(url: str) -> str:
     """The port under a ``spy://`` URL (opening the spy again would truncate its wire log,
     the record of what just happened); any other URL as it is."""

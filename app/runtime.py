@@ -599,6 +599,7 @@ class Runtime:
         if t1 - t0 > SLOW_TICK_S:
             self._warn_slow_tick(t1 - t0, since=t0)
         self._watchdog.feed()  # only a loop that keeps ticking keeps the service alive
+        self.robot.base.alive()  # (and the robot moving: the stop guard's beat)
         self.ticks += 1
         now = self.clock.now()
         if self._recorder.record(self.ticks, now):  # (the tip can only move with a status)

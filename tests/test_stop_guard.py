@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from roomba_fixtures import roomba_sim_on_a_pty
 
-from app.emergency_stop import stop_sequence
+from app.emergency_stop import halt_sequence, stop_sequence
 from app.hardware import oi
 from app.hardware.stop_guard import StopGuard
 
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DRIVER = """
 import os, sys, time
 from app.clock import MonotonicClock
-from app.hardware.roomba import Roomba
+from app.hardware.roomba import MotionRefused, Roomba
 robot = Roomba(sys.argv[1], clock=MonotonicClock(), stop_guard=sys.argv[2] == "1")
 robot.open()
 print("guard armed" if robot._guard is not None and robot._guard.armed else "no guard", flush=True)
@@ -40,7 +40,11 @@ if sys.argv[3] in ("close", "close-broken"):
     print("closed", flush=True)
     time.sleep(60)
 while True:  # the app at work: a drive command every tick, until it is killed
-    robot.drive_direct(150, 150)
+    try:
+        robot.drive_direct(150, 150)
+    except MotionRefused:  # (stale frames after a SIGCONT: the tree's guard holds, then goes on)
+        pass
+    robot.alive()  # (the runtime's beat, each tick)
     time.sleep(0.05)
 """
 
@@ -106,6 +110,34 @@ def test_a_killed_app_leaves_the_robot_stopped_only_with_the_guard(served, guard
         assert after["wheels_mm_s"] == [0, 0] and after["mode"] == oi.MODE_PASSIVE
     else:  # what the guard is for: the Open Interface has no timeout
         assert after["wheels_mm_s"] == [150, 150] and after["mode"] == oi.MODE_SAFE
+
+
+def test_an_app_stopped_while_it_lives_on_has_its_wheels_stopped_and_they_go_on_after(served):
+    """SIGSTOP (a debugger, ``kill -STOP``) cannot be caught: the app stays, its loop stands
+    still, and the robot would run its last command. The guard sees the beats stop; after
+    SIGCONT the driver finds the robot standing and sends its command again."""
+    port, status = served
+    app = _app(port, True, "kill")
+    try:
+        assert app.stdout is not None
+        assert app.stdout.readline().strip() == "guard armed"
+        driving = _wait_for(status, lambda s: s["wheels_mm_s"] == [150, 150], timeout_s=15.0)
+        assert driving["wheels_mm_s"] == [150, 150]
+        os.kill(app.pid, signal.SIGSTOP)
+        stopped_at = time.monotonic()
+        halted = _wait_for(status, lambda s: s["wheels_mm_s"] == [0, 0], timeout_s=4.0)
+        took = time.monotonic() - stopped_at
+        assert halted["wheels_mm_s"] == [0, 0], "still driving while the app is stopped"
+        assert halted["mode"] == oi.MODE_SAFE  # the wheels only: the app's robot, as it left it
+        assert took >= 0.8  # (the guard waits out its hang_s, 1 s: a slow tick is no hang)
+        os.kill(app.pid, signal.SIGCONT)
+        again = _wait_for(status, lambda s: s["wheels_mm_s"] == [150, 150], timeout_s=5.0)
+        assert again["wheels_mm_s"] == [150, 150], app.stderr.read() if app.poll() else ""
+    finally:
+        os.kill(app.pid, signal.SIGCONT)
+        app.kill()
+        app.wait()
+    assert app.stderr is not None and "has not ticked for 1 s" in app.stderr.read()
 
 
 def test_a_clean_close_disarms_the_guard_without_touching_the_robot(served):
@@ -219,8 +251,9 @@ def test_an_app_killed_while_the_guard_arms_still_gets_the_robot_stopped():
     try:
         tty.setraw(slave)
         stop = stop_sequence()
+        argv = [os.ttyname(slave), "115200", "0", stop.hex(), halt_sequence().hex(), "1.0"]
         guard = subprocess.Popen(
-            [sys.executable, "-c", GUARD_PROGRAM, os.ttyname(slave), "115200", "0", stop.hex()],
+            [sys.executable, "-c", GUARD_PROGRAM, *argv],
             stdin=subprocess.PIPE,
             stdout=write_end,
             stderr=subprocess.PIPE,

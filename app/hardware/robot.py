@@ -294,6 +294,7 @@ def build_robot(
         brc_wake=robot_cfg.brc_wake,
         sensing=sensing,
         stop_guard=robot_cfg.stop_guard and robot_cfg.backend == "roomba",
+        stop_guard_hang_s=robot_cfg.stop_guard_hang_s,
     )
     try:
         scene = sim.scene if sim is not None else None

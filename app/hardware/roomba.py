@@ -439,6 +439,7 @@ class Roomba:
         max_events: int = 256,
         sensing: str = "stream",
         stop_guard: bool = False,
+        stop_guard_hang_s: float = 1.0,
     ) -> None:
         if not url:
             raise ValueError("url: a serial port or URL is needed (e.g. /dev/ttyUSB0, sim://NAME)")
@@ -481,6 +482,11 @@ class Roomba:
         #: The dead man's switch (:mod:`app.hardware.stop_guard`) armed while the driver is
         #: open, when asked for and the port is one another process can open.
         self.stop_guard = stop_guard and not url.startswith(_IN_PROCESS_URLS)
+        if not stop_guard_hang_s > 0:
+            raise ValueError(f"stop_guard_hang_s must be > 0, got {stop_guard_hang_s!r}")
+        #: Seconds without :meth:`alive` (the app's loop not ticking) before the guard stops
+        #: the wheels of a process that lives on (suspended, hung).
+        self.stop_guard_hang_s = float(stop_guard_hang_s)
         self._guard: StopGuard | None = None
         #: After :meth:`close`: whether the robot is known stopped (the driver's stop written,
         #: or the guard's); False when the link was down and the guard could not reach it
@@ -568,7 +574,9 @@ class Roomba:
         if self.stop_guard:
             from app.hardware.stop_guard import StopGuard
 
-            self._guard = StopGuard(self.url, self.baudrate, brc_wake=self.brc_wake)
+            self._guard = StopGuard(
+                self.url, self.baudrate, brc_wake=self.brc_wake, hang_s=self.stop_guard_hang_s
+            )
             self._guard.arm()
         return self
 
@@ -995,6 +1003,13 @@ class Roomba:
                 listener(event)
             except Exception:
                 log.exception("base: event listener %r failed", listener)
+
+    def alive(self) -> None:
+        """The app's loop is ticking (the runtime calls this every tick): the stop guard's
+        beat, so that it stops the wheels when the loop stops while the process lives on."""
+        guard = self._guard
+        if guard is not None:
+            guard.beat()
 
     def add_listener(self, listener: EventListener) -> Callable[[], None]:
         """Call ``listener(event)`` on every :class:`RoombaEvent`; returns an unsubscriber."""

@@ -15,15 +15,26 @@ the child reads end-of-file instead, opens the serial port and sends
 :func:`~app.emergency_stop.stop_sequence`. The child ignores SIGINT and SIGTERM and runs in
 its own session, so Ctrl-C in the terminal or a signal to the process group cannot take it
 down before the app it guards.
+
+It also watches an app that is still there but has stopped ticking (suspended by SIGSTOP or
+a debugger, or hung in C code): the app's loop writes a beat (``.``) as it ticks
+(:meth:`StopGuard.beat`, through the driver's :meth:`~app.hardware.roomba.Roomba.alive`), and
+when beats stop coming for ``hang_s`` the child sends
+:func:`~app.emergency_stop.halt_sequence`: the wheels to zero and nothing else. A loop that
+comes back finds the robot standing; the driver sees the wheels differ from the command in
+force and sends it again. Under systemd the watchdog restarts such a service too, but only
+after ``WatchdogSec``.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import subprocess
 import sys
 import threading
+import time
 import weakref
 
 log = logging.getLogger(__name__)
@@ -35,11 +46,12 @@ log = logging.getLogger(__name__)
 #: killed as soon as its main process has died). A write that fails on the open port (the
 #: adapter was unplugged and came back) is tried once more on a freshly opened one.
 GUARD_PROGRAM = r"""
-import os, signal, sys
+import os, select, signal, sys
 signal.signal(signal.SIGINT, signal.SIG_IGN)
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
 url, baudrate, hold_rts = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
-stop = bytes.fromhex(sys.argv[4])
+stop, halt = bytes.fromhex(sys.argv[4]), bytes.fromhex(sys.argv[5])
+hang_s = float(sys.argv[6])
 
 def opened():
     port = serial.serial_for_url(
@@ -61,7 +73,34 @@ try:
     sys.stdout.flush()
 except OSError:  # the app died before it read this: send the stop anyway (one is never wrong)
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # (and no "Exception ignored" at exit)
-word = sys.stdin.buffer.read()
+# The app's words are "bye" and "stop", then it closes the pipe; while its loop runs it
+# writes a "." each tick. Beats that stop coming (it is suspended, or hung) while the
+# process lives on: the wheels are stopped, once, and nothing else (the stream and the
+# mode stay, so a loop that comes back finds the robot as it left it, but standing).
+fd = sys.stdin.fileno()
+said, beating, halted = b"", False, False
+while True:
+    ready, _, _ = select.select([fd], [], [], hang_s if beating and not halted else None)
+    if not ready:
+        try:
+            port.write(halt)
+            port.flush()
+            print(
+                f"affecta stop guard: the app's loop has not ticked for {hang_s:g} s "
+                f"(suspended or hung); wheels stopped on {url}",
+                file=sys.stderr,
+            )
+        except Exception as exc:
+            print(f"affecta stop guard: could not stop the wheels on {url}: {exc}", file=sys.stderr)
+        halted = True
+        continue
+    chunk = os.read(fd, 4096)
+    if not chunk:
+        break
+    if b"." in chunk:
+        beating, halted = True, False
+    said = (said + chunk.replace(b".", b""))[-8:]
+word = said
 if word == b"bye":
     sys.exit(0)
 why = "the app could not stop the robot itself" if word == b"stop" else "the app died"
@@ -89,6 +128,11 @@ print(f"affecta stop guard: {why}; stop sent to the robot on {url}", file=sys.st
 
 #: Seconds to wait for the guard process to say it is armed (a Pi starts Python in ~0.2 s).
 ARM_TIMEOUT_S = 10.0
+#: Default seconds without a beat (the app's loop not ticking) before the guard stops the
+#: wheels: ten ticks of 100 ms; ``[robot] stop_guard_hang_s``.
+HANG_S = 1.0
+#: Beats are written at most this often (a tick is 100 ms; a write per tick is not needed).
+BEAT_EVERY_S = 0.2
 
 
 #: The guards armed in this process (see :func:`_after_fork_in_child`).
@@ -110,11 +154,17 @@ os.register_at_fork(after_in_child=_after_fork_in_child)
 class StopGuard:
     """Arms a guard process for the robot on ``url``; :meth:`release` disarms it."""
 
-    def __init__(self, url: str, baudrate: int, *, brc_wake: bool = False) -> None:
+    def __init__(
+        self, url: str, baudrate: int, *, brc_wake: bool = False, hang_s: float = HANG_S
+    ) -> None:
+        if not hang_s > 0:
+            raise ValueError(f"hang_s must be > 0, got {hang_s!r}")
         self.url = url
         self.baudrate = baudrate
         self.brc_wake = brc_wake
+        self.hang_s = hang_s
         self.process: subprocess.Popen[bytes] | None = None
+        self._beat_at = -math.inf  # (monotonic time of the last beat written)
         #: Why the last :meth:`arm` did not arm (None once it did).
         self.problem: str | None = None
 
@@ -125,7 +175,7 @@ class StopGuard:
     def arm(self) -> bool:
         """Start the guard process; whether it is armed. A guard that cannot start is logged
         as a warning (the robot runs unguarded against SIGKILL), never an error."""
-        from app.emergency_stop import raw_port, stop_sequence
+        from app.emergency_stop import halt_sequence, raw_port, stop_sequence
 
         if self.armed:
             return True
@@ -138,6 +188,8 @@ class StopGuard:
             str(self.baudrate),
             "1" if self.brc_wake else "0",
             stop_sequence().hex(),
+            halt_sequence().hex(),
+            repr(self.hang_s),
         ]
         try:
             process = subprocess.Popen(
@@ -159,6 +211,22 @@ class StopGuard:
         _ARMED.add(self)
         log.debug("stop guard armed for %s (pid %d)", self.url, process.pid)
         return True
+
+    def beat(self) -> None:
+        """The app's loop is ticking: called every tick, written at most every
+        :data:`BEAT_EVERY_S`. When beats stop coming for ``hang_s`` while the process lives on
+        (Ctrl-Z is handled before it suspends; SIGSTOP, a debugger or a hang are not), the
+        guard stops the wheels. Beats start the watch: before the first, nothing is timed."""
+        process = self.process
+        now = time.monotonic()
+        if process is None or process.stdin is None or now - self._beat_at < BEAT_EVERY_S:
+            return
+        self._beat_at = now
+        try:
+            process.stdin.write(b".")
+            process.stdin.flush()
+        except (OSError, ValueError):  # the guard is gone; release() says so
+            pass
 
     def _not_armed(self, problem: str) -> bool:
         self.problem = (
@@ -204,4 +272,4 @@ def _readline_within(process: subprocess.Popen[bytes], timeout_s: float) -> byte
     return out[0] if out else b""
 
 
-__all__ = ["ARM_TIMEOUT_S", "GUARD_PROGRAM", "StopGuard"]
+__all__ = ["ARM_TIMEOUT_S", "BEAT_EVERY_S", "GUARD_PROGRAM", "HANG_S", "StopGuard"]
