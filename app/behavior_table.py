@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.config import NotARegularFile, TomlError, parse_toml, read_regular_file
+from app.config import NotARegularFile, TomlError, parse_toml, read_settings_file
 from app.hardware.antenna import MAX_RATE_HZ
 from app.hardware.interfaces import EXPRESSIONS, MAX_INTENSITY
 
@@ -158,11 +158,11 @@ def load_behavior_table(path: str | Path | None = None) -> BehaviorTable:
     else:
         source = str(path)
         try:  # (a FIFO or /dev/zero would hang the read, as for the config file)
-            text = read_regular_file(Path(path)).decode("utf-8")
+            text = read_settings_file(Path(path)).decode("utf-8")
         except FileNotFoundError:
             raise BehaviorTableError(f"{source}: no such file") from None
-        except NotARegularFile:
-            raise BehaviorTableError(f"{source}: not a regular file") from None
+        except NotARegularFile as exc:
+            raise BehaviorTableError(f"{source}: {exc}") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise BehaviorTableError(f"{source}: cannot read it ({exc})") from None
     try:

@@ -734,11 +734,11 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
         return Config()
     source = str(resolved)
     try:
-        raw = read_regular_file(resolved)
+        raw = read_settings_file(resolved)
     except FileNotFoundError:
         raise ConfigError(source, "", "no such file") from None
-    except NotARegularFile:
-        raise ConfigError(source, "", "not a regular file") from None
+    except NotARegularFile as exc:
+        raise ConfigError(source, "", str(exc)) from None
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read it ({exc.strerror or exc})") from None
     try:
@@ -751,19 +751,39 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
 
 
 class NotARegularFile(OSError):
-    """The path names a device, a FIFO, a directory, ...: not a file to read settings from."""
+    """The path names something settings are not read from (a FIFO, a socket, a device
+    that never ends); the message says which."""
 
 
-def read_regular_file(path: Path) -> bytes:
-    """The bytes of ``path``, which must be a regular file (a symlink to one is fine).
+#: The most a settings file (the config, a behaviour table) may hold: far beyond any real
+#: one, and the end of a device that never ends (/dev/zero), which was read until memory ran
+#: out.
+MAX_SETTINGS_BYTES = 1 << 20
+#: Paths that name a pipe a shell made and writes (``<(...)``, a pipe into stdin): read.
+_SHELL_PIPES = ("/dev/stdin", "/dev/fd/", "/proc/self/fd/")
 
-    Anything else is refused before it is opened: ``/dev/zero`` would be read without end
-    and opening a FIFO blocks until something writes to it, so ``AFFECTA_CONFIG`` naming
-    either hung the command.
+
+def read_settings_file(path: Path) -> bytes:
+    """The bytes of a settings file, at most :data:`MAX_SETTINGS_BYTES`.
+
+    A regular file (or a symlink to one), a character device (``--config /dev/null`` is how
+    a person says "the defaults, whatever ``$AFFECTA_CONFIG`` says") and a pipe the shell
+    made (``--config <(...)``, ``/dev/stdin``) are read. A named FIFO in the file system is
+    refused before it is opened, since the open blocks until something writes to it (the
+    command hung), and so is a socket; a device that never ends is refused at the limit.
     """
-    if not stat.S_ISREG(path.stat().st_mode):
-        raise NotARegularFile(f"{path}: not a regular file")
-    return path.read_bytes()
+    mode = path.stat().st_mode
+    if stat.S_ISFIFO(mode) and not str(path).startswith(_SHELL_PIPES):
+        raise NotARegularFile("a named pipe (FIFO), not a file of settings")
+    if stat.S_ISSOCK(mode) or stat.S_ISBLK(mode):
+        raise NotARegularFile("not a file of settings (a socket or a block device)")
+    with open(path, "rb") as f:  # (a directory raises IsADirectoryError here)
+        data = f.read(MAX_SETTINGS_BYTES + 1)
+    if len(data) > MAX_SETTINGS_BYTES:
+        raise NotARegularFile(
+            f"more than {MAX_SETTINGS_BYTES >> 20} MiB: not a file of settings (a device?)"
+        )
+    return data
 
 
 class TomlError(ValueError):

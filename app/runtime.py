@@ -719,6 +719,7 @@ class Runtime:
         paced = pace is not None and self.clock.is_virtual
         wall_start = time.monotonic()
         self._stop.clear()
+        self._suspend_asked = False  # (a Ctrl-Z is acted on within the run it came in)
         restore = self._install_signals() if handle_signals else None
         start = self.clock.now()
         end = None if seconds is None else start + seconds
@@ -748,6 +749,8 @@ class Runtime:
                 if progress is not None and self.clock.now() >= next_progress:
                     next_progress += progress_every_s
                     progress(self)
+            if self._suspend_asked:  # (it came in the last tick: the loop ended before it)
+                self._suspend()
         except BaseException:
             with contextlib.suppress(Exception):
                 self.robot.base.stop()

@@ -11,7 +11,9 @@ tree aware of it and recovers:
   let go, rather than backed off from again and again;
 * **cliff / wheel drop**: stop and hold until the sensors are clear (the driver refuses every
   motion meanwhile), then back off and turn away as for a bump; one that came and went
-  between two ticks (the driver stopped the wheels for it) is backed off from all the same;
+  between two ticks (the driver stopped the wheels for it) is backed off from all the same,
+  unless the guard's own back-off or turn met it: that move then ends, and no new back-off
+  starts (it would drive at what is behind);
 * **stale sensors / link down**: stop and hold until frames flow again; no motion.
 
 A back-off once owed is owed until the turn away is done: a short stall or a dropped link
@@ -110,7 +112,17 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             # this tick (a frame or two over an edge, a wheel that bounced): the robot was
             # there all the same, and the task's next command would drive on from it
             reason, detail = passed
-            self._enter("reverse", reason, now, detail=f"{detail}, cleared before the tick")
+            detail = f"{detail}, cleared before the tick"
+            if self._phase in ("reverse", "turn"):
+                # met by the guard's own back-off or turn: behind or beside the robot, so
+                # backing off again would drive at it. That move ends here (a reverse goes
+                # on to the turn, a turn to the task); nothing starts a back-off anew
+                self.handled[reason] = self.handled.get(reason, 0) + 1
+                self._publish(reason, f"{detail}, while recovering: that move ends")
+                log.info("safety: %s while %s; ending that move", reason, self._phase)
+                self._until = now
+                return self._recover(base, now)
+            self._enter("reverse", reason, now, detail=detail)
             self._begin_reverse(now)
             return self._recover(base, now)
         if self._phase == "hold":

@@ -229,5 +229,5 @@ def test_a_table_that_is_a_fifo_is_refused_not_waited_on(tmp_path):
     assert done.returncode == 2, done.stderr
     assert done.stderr == (
         f"affecta: tree.behaviors_file = 'table.toml': {tmp_path / 'table.toml'}: "
-        "not a regular file\n"
+        "a named pipe (FIFO), not a file of settings\n"
     )

@@ -472,3 +472,30 @@ def test_a_bump_over_before_the_tick_ends_a_time_of_drive_run_which_backs_off(tm
         assert any(left < 0 and right < 0 for left, right in heard)
     finally:
         rt.close()
+
+
+def test_a_cliff_met_by_the_guards_own_back_off_ends_it_rather_than_starting_another(tmp_path):
+    """Backing off from a bump, the robot meets a cliff (a side sensor over an edge, a
+    moment): backing off again and again would drive it at the edge. However often that
+    happens, it backs off no further than one back-off."""
+    rt = _stream_runtime(tmp_path)
+    try:
+        _forward(rt, PERFORMING)
+        _drive_into_wall(rt)
+        guard = _guard(rt)
+        assert rt.run(until=lambda r: guard.phase == "reverse", seconds=10) == "until"
+        start = rt.robot.base.distance_mm
+        sim = rt.robot.sim.roomba
+        flickers = 0
+        while guard.phase == "reverse" and flickers < 12:
+            _between_ticks(
+                rt, lambda r: sim.set_cliff("right"), lambda r: sim.set_cliff("right", False)
+            )
+            flickers += 1
+        assert rt.run(until=lambda r: guard.phase != "reverse", seconds=10) == "until"
+        backed = start - rt.robot.base.distance_mm
+        safety = rt.config.tree.safety
+        assert 0 <= backed <= safety.reverse_s * safety.reverse_mm_s * 1.1
+        assert guard.handled.get("cliff", 0) >= 1
+    finally:
+        rt.close()

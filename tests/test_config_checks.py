@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from app.cli import main
-from app.config import ConfigError, config_from_dict
+from app.config import Config, ConfigError, config_from_dict, load_config
 from app.store import Store, store_path
 from app.testing import open_runtime
 
@@ -175,8 +175,14 @@ def test_simulate_holds_people_and_minutes_to_the_configs_own_limits(
     assert not (tmp_path / "s" / "affecta.db").exists()
 
 
-@pytest.mark.parametrize("kind", ["fifo", "device"])
-def test_a_config_that_is_not_a_regular_file_is_refused_not_waited_on(tmp_path, kind):
+@pytest.mark.parametrize(
+    ("kind", "problem"),
+    [
+        ("fifo", "a named pipe (FIFO), not a file of settings"),
+        ("device", "more than 1 MiB: not a file of settings (a device?)"),
+    ],
+)
+def test_a_config_that_is_not_a_regular_file_is_refused_not_waited_on(tmp_path, kind, problem):
     """``AFFECTA_CONFIG=/dev/zero`` read without end and a FIFO blocked the open: both hung.
     Run in a child with a time limit (and a memory cap, so the old reading of /dev/zero
     fails fast instead of filling the machine)."""
@@ -192,7 +198,29 @@ def test_a_config_that_is_not_a_regular_file_is_refused_not_waited_on(tmp_path, 
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=20
     )
     assert done.returncode == 2, done.stderr
-    assert done.stderr == f"affecta: config error: {path}: not a regular file\n"
+    assert done.stderr == f"affecta: config error: {path}: {problem}\n"
+
+
+def test_dev_null_and_a_pipe_from_the_shell_are_read_as_configs(tmp_path, monkeypatch):
+    """``--config /dev/null`` says "the defaults" whatever $AFFECTA_CONFIG says, and
+    ``--config <(...)`` hands a pipe the shell writes: neither is a FIFO to wait on."""
+    monkeypatch.setenv("AFFECTA_CONFIG", str(_write(tmp_path, "[map]\nrows = 12\n")))
+    assert load_config("/dev/null") == Config(source="/dev/null")
+    read, write = os.pipe()
+    code = (
+        "import sys\nfrom app.config import load_config\nprint(load_config(sys.argv[1]).map.rows)"
+    )
+    child = subprocess.Popen(
+        [sys.executable, "-c", code, f"/dev/fd/{read}"],
+        pass_fds=[read],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    os.close(read)
+    os.write(write, b"[map]\nrows = 7\n")
+    os.close(write)
+    out, _ = child.communicate(timeout=20)
+    assert child.returncode == 0 and out.strip() == "7"
 
 
 def test_a_config_that_is_a_symlink_to_a_file_is_read(tmp_path, capsys, monkeypatch):

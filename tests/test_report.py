@@ -454,3 +454,13 @@ def test_the_report_gives_what_the_map_names_in_each_room_beside_its_votes(state
         assert entry["unvoted"] == named.count(None)
     text = (out / "report.md").read_text()
     assert "| room | best by its votes | worst | votes | measurements | the map's pick |" in text
+
+
+def test_a_room_without_votes_gets_no_sentence_about_its_votes_disagreeing_with_the_map():
+    from app.experiment.report import _map_disagreement
+
+    map_names_2 = {"best_behavior": 2, "measurements": [0, 0, 5, 0], "unvoted": 0}
+    unvoted = {"room": "2x3", "best_behavior": None, "map": map_names_2}
+    voted_1 = {"room": "6x5", "best_behavior": 1, "map": map_names_2}
+    (sentence,) = _map_disagreement({"a": unvoted, "b": voted_1})
+    assert "In 6x5 the map names 2 where the room's own votes name 1" in sentence

@@ -14,7 +14,7 @@ import pytest
 from roomba_fixtures import SimLink, link, make_link, run, run_until
 
 from app.clock import MonotonicClock, VirtualClock
-from app.config import config_from_dict
+from app.config import ConfigError, config_from_dict
 from app.hardware import oi
 from app.hardware.protocol_sim import unregister_sim
 from app.hardware.robot import build_robot
@@ -234,11 +234,15 @@ def test_config_sensing_auto_is_query_on_a_virtual_clock_and_checks_a_real_one()
         assert robot.base.sensing == "stream"
     finally:
         robot.close()
-    with pytest.raises(ValueError, match="virtual clock"):
+    # a simulated robot on a real clock (watched or voted on in real time) must stream too
+    with pytest.raises(ValueError, match="use 'stream' \\(or 'auto'\\) on a real clock"):
         build_robot(
-            config_from_dict({"robot": {"backend": "roomba", "sensing": "query"}}),
+            config_from_dict({"robot": {"backend": "sim", "sensing": "query"}}),
             clock=MonotonicClock(),
         )
+    # and the real robot is refused by the config check, before anything is built
+    with pytest.raises(ConfigError, match="the real robot \\(backend = 'roomba'\\) needs"):
+        config_from_dict({"robot": {"backend": "roomba", "sensing": "query"}})
 
 
 @pytest.mark.parametrize("length", [1, 10, 27, 30, 38])

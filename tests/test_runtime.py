@@ -199,12 +199,24 @@ def test_ctrl_z_stops_the_robot_before_the_process_is_suspended(tmp_path, monkey
         return bool(suspended) and r.robot.base.commanded != (0, 0)  # and then going on
 
     try:
-        rt.run(until=ctrl_z_while_driving, seconds=600)
+        assert rt.run(until=ctrl_z_while_driving, seconds=600) == "until"  # (it went on)
         assert signal.getsignal(signal.SIGTSTP) is not_handled  # put back after the run
+        assert sent and suspended == [(0, 0)]
+        # a Ctrl-Z in the tick that ends the run is acted on before that run returns, not
+        # kept for the next one
+        suspended.clear()
+
+        def ctrl_z_and_done(r):
+            signal.raise_signal(signal.SIGTSTP)
+            return True
+
+        assert rt.run(until=ctrl_z_and_done, seconds=60) == "until"
+        assert suspended == [(0, 0)]
+        assert rt.run(max_ticks=3) == "ticks"
+        assert suspended == [(0, 0)]  # (and the next run does not suspend for it)
     finally:
         rt.close()
         signal.signal(signal.SIGTSTP, previous)
-    assert sent and suspended == [(0, 0)]
 
 
 def test_tick_statistics_and_transition_log(tmp_path):

@@ -199,13 +199,14 @@ def _map_disagreement(training: Mapping[str, Any]) -> list[str]:
     out = []
     for entry in training.values():
         pick = (entry.get("map") or {}).get("best_behavior")
-        if pick is not None and pick != entry["best_behavior"]:
+        voted = entry["best_behavior"]
+        if pick is not None and voted is not None and pick != voted:
             out.append(
                 f"\nIn {entry['room']} the map names {pick} where the room's own votes name "
-                f"{entry['best_behavior']}: every vote also counts, at half weight a step, at "
-                "every other node, so where the rooms' regions interleave on the map the other "
-                "room's votes outweigh this one's. The robot in this room would perform "
-                f"{pick}."
+                f"{voted}: every vote also counts at the nodes around its own, at half weight "
+                "a step (over the whole grid unless `[map] radius` is set), so where the "
+                "rooms' regions interleave on the map another room's votes outweigh this "
+                f"one's. The robot in this room would perform {pick}."
             )
     return out
 

@@ -11,9 +11,9 @@ from the interactions recorded in that room (not the map's neighbourhood-weighte
 **The map's pick** per room is what the robot has learned to perform there: the best
 behaviour (by the run's own rule) at the node the trained map places each of the room's
 measurements at, the most common of those (Figure 4 read room by room). It can differ from
-the room's best by its votes: every vote also counts at every other node, at half weight a
-step, so where two rooms' regions interleave on the map one room's votes can outweigh the
-other's own.
+the room's best by its votes: every vote also counts at the nodes around its own, at half
+weight a step (the whole grid unless ``[map] radius`` is set), so where two rooms' regions
+interleave on the map one room's votes can outweigh the other's own.
 
 **Regret** (simulation only; a real robot's people have no known true preferences). With
 ``W[i, j]`` the population's probability of preferring ``i`` over ``j`` in a room
