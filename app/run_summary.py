@@ -85,8 +85,10 @@ def summarise(store: Store, *, run_id: int | None = None) -> dict[str, Any]:
 
 def _summarise(store: Store, run_id: int | None) -> dict[str, Any]:
     totals = store.totals()
-    measurements = store.measurements(run_id=run_id)
-    interactions = store.interactions(run_id=run_id)
+    # (one run's rows only: with no run asked for, reading every row of a robot's months
+    # would cost seconds and a hundred MB for nothing)
+    measurements = store.measurements(run_id=run_id) if run_id is not None else []
+    interactions = store.interactions(run_id=run_id) if run_id is not None else []
     extended_from = next(
         (
             r.config.get("extended_from")

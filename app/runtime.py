@@ -164,27 +164,81 @@ class Transition:
         return json.dumps(record)
 
 
-def read_transitions(path: str | Path) -> Iterator[Transition]:
-    """Replay a transition log (a state directory or the file itself), oldest first.
+def read_transitions(path: str | Path, *, last: int | None = None) -> Iterator[Transition]:
+    """Replay a transition log (a state directory or the file itself), oldest first;
+    ``last``: only the newest that many.
 
     A torn last line (the process was killed mid-write) is skipped; any other bad line
-    (bad JSON, not UTF-8) is a ValueError naming the line number.
+    (bad JSON, not UTF-8) is a ValueError naming the line number. The log is never cut
+    (a robot's month is a hundred MB or more), so it is read a line at a time, and with
+    ``last`` only its end is read and parsed (the lines before are only counted, for the
+    line numbers).
     """
     p = Path(path)
     if p.is_dir():
         p = p / TRANSITIONS_FILE
+    if last is not None and last < 0:
+        raise ValueError(f"last must be >= 0, got {last}")
     with p.open("rb") as f:
-        lines = f.readlines()
-    for i, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            yield _parse_transition(line)
-        except ValueError as exc:
-            if i == len(lines) and not line.endswith(b"\n"):
-                log.warning("%s: line %d is incomplete (torn write); skipped", p, i)
-                return
-            raise ValueError(f"{p}: line {i} is not a transition: {exc}") from None
+        if last is None:
+            yield from _replay(p, iter(enumerate(f, 1)))
+        elif last > 0:
+            # a line more than asked (a torn last line is no transition), and more again
+            # while blank lines leave too few, until the whole log has been read
+            n = last + 1
+            while True:
+                lines = _last_lines(f, n)
+                got = list(_replay(p, iter(lines)))
+                if len(got) >= last or not lines or lines[0][0] == 1:
+                    yield from got[-last:]
+                    return
+                n *= 2
+
+
+def _replay(p: Path, lines: Iterator[tuple[int, bytes]]) -> Iterator[Transition]:
+    """The transitions of numbered lines; see :func:`read_transitions`."""
+    current = next(lines, None)
+    while current is not None:
+        following = next(lines, None)  # (one line ahead: the last one is told apart)
+        i, line = current
+        if line.strip():
+            try:
+                yield _parse_transition(line)
+            except ValueError as exc:
+                if following is None and not line.endswith(b"\n"):
+                    log.warning("%s: line %d is incomplete (torn write); skipped", p, i)
+                    return
+                raise ValueError(f"{p}: line {i} is not a transition: {exc}") from None
+        current = following
+
+
+#: How much of the log's end is read at a time when only its last lines are wanted.
+_TAIL_BLOCK = 64 * 1024
+
+
+def _last_lines(f: IO[bytes], n: int) -> list[tuple[int, bytes]]:
+    """The last ``n`` lines of ``f`` (cut at ``\\n``, as iterating the file cuts them) with
+    their line numbers, read from its end; the lines before are only counted."""
+    end = f.seek(0, os.SEEK_END)
+    start, tail = end, b""
+    # n lines need n newlines before the last byte (the line before them begins after one)
+    while start > 0 and tail.count(b"\n", 0, max(0, len(tail) - 1)) < n:
+        step = min(_TAIL_BLOCK, start)
+        start -= step
+        f.seek(start)
+        tail = f.read(step) + tail
+    parts = tail.split(b"\n")
+    lines = [part + b"\n" for part in parts[:-1]] + ([parts[-1]] if parts[-1] else [])
+    keep = lines[-n:]  # (past a first line that may have begun before what was read)
+    first = end - sum(len(line) for line in keep)  # (where the first kept line begins)
+    f.seek(0)
+    before = 0
+    while f.tell() < first:
+        block = f.read(min(_TAIL_BLOCK, first - f.tell()))
+        if not block:
+            break
+        before += block.count(b"\n")
+    return [(before + k + 1, line) for k, line in enumerate(keep)]
 
 
 def _parse_transition(line: bytes) -> Transition:

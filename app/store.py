@@ -218,6 +218,16 @@ def make_directory(path: Path) -> None:
         raise
 
 
+def _newest(last: int | None) -> str:
+    """The ORDER BY of a query for every row (oldest first) or the newest ``last`` (newest
+    first: the caller reverses them)."""
+    if last is None:
+        return "ORDER BY id"
+    if last < 0:
+        raise ValueError(f"last must be >= 0, got {last}")
+    return "ORDER BY id DESC LIMIT ?"
+
+
 def store_path(state_dir: str | os.PathLike[str]) -> Path:
     """The store file inside a state directory."""
     return Path(state_dir) / DB_NAME
@@ -923,15 +933,19 @@ class Store:
         return int(self._query("SELECT COUNT(*) FROM runs")[0][0])
 
     def measurements(
-        self, *, room: str | None = None, run_id: int | None = None
+        self, *, room: str | None = None, run_id: int | None = None, last: int | None = None
     ) -> list[Measurement]:
-        """Measurements in order, optionally only those in ``room`` and/or of ``run_id``."""
+        """Measurements in order, optionally only those in ``room`` and/or of ``run_id``;
+        ``last``: only the newest that many (still oldest first), read as such (a live
+        dashboard asks for a dozen of a store that may hold months)."""
         where, params = _filters(room=room, run_id=run_id)
         rows = self._query(
             "SELECT id, run_id, wall, mono, mode, room, raw, vector, node_row, node_col, learned, "
-            f"event_seq FROM measurements{where} ORDER BY id",
-            params,
+            f"event_seq FROM measurements{where} {_newest(last)}",
+            (*params, *(() if last is None else (last,))),
         )
+        if last is not None:
+            rows.reverse()
         with self._decoding("a measurement"):
             return self._measurements(rows)
 
@@ -960,16 +974,20 @@ class Store:
         room: str | None = None,
         node: tuple[int, int] | None = None,
         run_id: int | None = None,
+        last: int | None = None,
     ) -> list[Interaction]:
-        """Interactions in order, optionally only those in ``room`` / at ``node`` / of a run."""
+        """Interactions in order, optionally only those in ``room`` / at ``node`` / of a run;
+        ``last``: only the newest that many (still oldest first)."""
         where, params = _filters(room=room, run_id=run_id, node=node)
         interrupted = "interrupted" if self.schema_version >= 2 else "0"
         rows = self._query(
             "SELECT id, run_id, wall, mono, node_row, node_col, shown_first, shown_second, "
             f"winner, source, strategy, person, room, event_seq, {interrupted} "
-            f"FROM interactions{where} ORDER BY id",
-            params,
+            f"FROM interactions{where} {_newest(last)}",
+            (*params, *(() if last is None else (last,))),
         )
+        if last is not None:
+            rows.reverse()
         with self._decoding("an interaction"):
             return [
                 Interaction(

@@ -661,3 +661,42 @@ def test_run_counts_are_this_runs_and_counts_the_stores(tmp_path):
     assert this.interactions == store.interactions - first.interactions >= 1
     with Store.open(store_path(tmp_path), create=False, readonly=True) as s:
         assert s.totals().interactions == store.interactions
+
+
+@pytest.mark.parametrize("block", [7, 64, 65536])
+@pytest.mark.parametrize(
+    "ending",
+    ["whole", "torn", "blank lines", "no newline at the end"],
+)
+def test_the_last_transitions_are_read_from_the_end_as_the_whole_log_reads_them(
+    tmp_path, monkeypatch, block, ending
+):
+    """``status --transitions --last N`` on a log that is never cut: only its end is read,
+    and it gives what reading it all would, line numbers in errors included."""
+    import json
+
+    import app.runtime
+
+    monkeypatch.setattr(app.runtime, "_TAIL_BLOCK", block)  # (many reads of the end)
+    records = [
+        json.dumps({"tick": i, "t": i / 10, "node": f"n{i % 3}", "from": "a", "to": "b", "run": 1})
+        for i in range(40)
+    ]
+    text = "\n".join(records) + "\n"
+    if ending == "torn":
+        text += '{"tick": 40, "t": 4.0, "no'
+    elif ending == "blank lines":
+        text = text.replace(records[30] + "\n", records[30] + "\n\n\n")
+    elif ending == "no newline at the end":
+        text = text[:-1]
+    log_file = tmp_path / "transitions.jsonl"
+    log_file.write_text(text)
+    every = list(read_transitions(log_file))
+    assert len(every) == 40
+    for last in (0, 1, 2, 9, 39, 40, 41, 100):
+        assert list(read_transitions(log_file, last=last)) == (every[-last:] if last else [])
+    bad = text.replace(records[35], "[1, 2]")
+    log_file.write_text(bad)
+    lineno = bad.splitlines().index("[1, 2]") + 1
+    with pytest.raises(ValueError, match=rf"line {lineno} is not a transition"):
+        list(read_transitions(log_file, last=8))

@@ -788,3 +788,32 @@ def test_a_store_opened_by_a_relative_path_is_let_go_of_after_a_chdir(tmp_path, 
     monkeypatch.chdir("/")
     store.close()
     Store.open(path, create=False).close()  # not "another store of this process is writing"
+
+
+@pytest.mark.parametrize("last", [0, 1, 12, 299, 300, 1000])
+def test_the_newest_rows_are_read_as_such_and_in_order(tmp_path, last):
+    """What a live dashboard asks for: the newest dozen, not every row of months sliced."""
+    with Store.open(filled_store_file(tmp_path / DB_NAME), readonly=True) as s:
+        every_m, every_i = s.measurements(), s.interactions()
+        assert s.measurements(last=last) == (every_m[-last:] if last else [])
+        assert s.interactions(last=last) == (every_i[-last:] if last else [])
+        assert s.measurements(room="big", last=last) == (every_m[-last:] if last else [])
+        with pytest.raises(ValueError, match="last must be >= 0"):
+            s.measurements(last=-1)
+
+
+def test_a_summary_of_the_whole_store_reads_no_run_rows(tmp_path, monkeypatch):
+    """``affecta status`` of a robot's months: the totals come from counts, and the rows of
+    every measurement and interaction are not read only to be thrown away."""
+    from app.run_summary import summarise
+
+    with Store.open(filled_store_file(tmp_path / DB_NAME), readonly=True) as s:
+        whole = summarise(s)
+        assert whole["measurements"] == 300 and whole["run"] is None
+
+        def refused(*args, **kwargs):
+            raise AssertionError("read every row")
+
+        monkeypatch.setattr(s, "measurements", refused)
+        monkeypatch.setattr(s, "interactions", refused)
+        assert summarise(s) == whole

@@ -71,11 +71,10 @@ def _transitions(state: object, args: argparse.Namespace) -> int:
     if not path.is_file():
         raise UserError(f"no transition log in {state} ({TRANSITIONS_FILE} is written by a run)")
     try:
-        items = list(read_transitions(path))
+        # (--last reads only the end of the log, which is never cut: months of a robot)
+        items = list(read_transitions(path, last=args.last))
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    if args.last is not None:
-        items = items[-args.last :] if args.last > 0 else []
     for t in items:
         if args.json:
             print(t.to_json())

@@ -136,7 +136,7 @@ class StoreReader:
         store = self._open()
         if store is None:
             return None
-        rows = store.measurements()[-limit:] if limit > 0 else []
+        rows = store.measurements(last=limit) if limit > 0 else []
         return {
             "measurements": [
                 {
@@ -158,7 +158,7 @@ class StoreReader:
         store = self._open()
         if store is None:
             return []
-        rows = store.interactions()[-limit:] if limit > 0 else []
+        rows = store.interactions(last=limit) if limit > 0 else []
         return [
             {
                 "id": i.id,
