@@ -583,3 +583,25 @@ def test_the_command_log_keeps_the_newest_commands_within_its_limit() -> None:
     assert [r.time for r in log] == sorted(r.time for r in log)  # still oldest first
     with pytest.raises(ValueError, match="limit"):
         CommandLog(limit=5)
+
+
+def test_what_the_simulated_devices_record_stays_bounded_over_a_long_simulation() -> None:
+    """A simulation of days recorded every PWM change, expression and word, and the
+    garbage collector's passes grew with them past a tick's length; each record now keeps
+    its newest entries."""
+    from app.clock import VirtualClock
+    from app.hardware.antenna import SimAntenna
+    from app.hardware.face import SimFace
+
+    clock = VirtualClock()
+    antenna, face = SimAntenna(clock), SimFace(clock)
+    expressions = ("neutral", "happy")
+    for i in range(120_000):
+        clock.advance(0.01)
+        antenna._apply(i % 60)  # (what waving sends, without a pattern's timing)
+        face.show(expressions[i % 2], i % 4)
+    for record, limit in ((antenna.commands, 100_000), (face.history, 50_000)):
+        assert len(record) <= limit
+        assert record.dropped + len(record) == 120_000
+    assert antenna.commands[-1] == (clock.now(), 119_999 % 60)  # the newest is kept
+    assert face.history[-1].time == clock.now()

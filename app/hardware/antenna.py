@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from app.clock import Clock
+from app.hardware.recent import Recent
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +137,7 @@ class SimAntenna(_WavingAntenna):
 
     def __init__(self, clock: Clock, *, max_pwm: int = 60) -> None:
         super().__init__(clock, max_pwm=max_pwm)
-        self.commands: list[tuple[float, int]] = []
+        self.commands: Recent[tuple[float, int]] = Recent(100_000)
 
     def _apply(self, pwm: int) -> None:
         self.commands.append((self._clock.now(), pwm))

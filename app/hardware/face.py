@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from app.clock import Clock
 from app.hardware.interfaces import EXPRESSIONS, MAX_INTENSITY, FaceListener
+from app.hardware.recent import Recent
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +95,7 @@ class SimFace(_ListenedFace):
     def __init__(self, clock: Clock) -> None:
         super().__init__()
         self._clock = clock
-        self.history: list[Shown] = []
+        self.history: Recent[Shown] = Recent(50_000)
 
     def _changed(self, expression: str, intensity: int) -> None:
         self.history.append(Shown(self._clock.now(), expression, intensity))

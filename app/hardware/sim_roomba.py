@@ -39,6 +39,7 @@ from typing import Any, NamedTuple
 
 from app.clock import Clock
 from app.hardware import oi
+from app.hardware.recent import Recent
 from app.sim.room import Room
 
 log = logging.getLogger(__name__)
@@ -145,24 +146,12 @@ class CommandRecord(NamedTuple):
     accepted: bool
 
 
-class CommandLog(list[CommandRecord]):
+class CommandLog(Recent[CommandRecord]):
     """The commands received, oldest first, keeping the last ``limit`` (a simulation of hours
-    receives millions; the oldest tenth is dropped at a time, so appends stay cheap)."""
+    receives millions)."""
 
     def __init__(self, limit: int = 200_000) -> None:
-        super().__init__()
-        if limit < 10:
-            raise ValueError(f"limit must be >= 10, got {limit}")
-        self.limit = limit
-        #: How many records were dropped from the front so far.
-        self.dropped = 0
-
-    def append(self, record: CommandRecord) -> None:
-        if len(self) >= self.limit:
-            cut = self.limit // 10
-            del self[:cut]
-            self.dropped += cut
-        super().append(record)
+        super().__init__(limit)
 
 
 @dataclass(frozen=True)
@@ -277,7 +266,7 @@ class SimRoomba:
         self.buttons = 0
         self._bump_bits = self._compute_bumps()  # bit0 right, bit1 left
         self.songs: dict[int, tuple[tuple[int, int], ...]] = {}
-        self.played: list[PlayedSong] = []
+        self.played: Recent[PlayedSong] = Recent(20_000)
         self._song_number = 0
         self._song_until = -math.inf
         self.pwm: tuple[int, int, int] = (0, 0, 0)  # main brush, side brush, vacuum
@@ -304,7 +293,7 @@ class SimRoomba:
         # logs for tests and the dashboard
         self.command_log = CommandLog()
         self.bump_onsets: list[float] = []
-        self.wheel_stops: list[float] = []
+        self.wheel_stops: Recent[float] = Recent(50_000)
         self.safety_stops: list[tuple[float, str]] = []
 
     # --- the serial side ---------------------------------------------------------------

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from app.clock import Clock
 from app.hardware.errors import HardwareError
+from app.hardware.recent import Recent
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +128,7 @@ class SimVoice:
         self.volume = volume
         self.timeout_s = timeout_s
         #: Everything said, oldest first.
-        self.said: list[Utterance] = []
+        self.said: Recent[Utterance] = Recent(20_000)
 
     def say(self, text: str) -> None:
         text = _check_text(text)
