@@ -12,6 +12,7 @@ Every problem is a :class:`BehaviorTableError` naming the file and the entry, e.
 from __future__ import annotations
 
 import importlib.resources
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -119,6 +120,37 @@ class BehaviorTable:
             "the table's speed: raise the limit or lower the speed to tell them apart"
         )
 
+    def notes(self, speed_limit_mm_s: int, perform_limit_s: float) -> list[str]:
+        """What a table the checks let through does that its author may not mean, one
+        sentence each, for the log at start and ``affecta doctor``: speeds the driver caps,
+        shows the tree cuts short, an intensity 0 that moves or waves (the paper's has only
+        its face and sound), sizes that shrink as intensity grows."""
+        out = []
+        if (capped := self.speed_cap_note(speed_limit_mm_s)) is not None:
+            out.append(capped)
+        cut = [b for b in self.behaviors if b.min_duration_s > perform_limit_s]
+        if cut:
+            which = ", ".join(f"{self.label(b.intensity)} ({b.min_duration_s:g} s)" for b in cut)
+            out.append(
+                f"{which} will be cut short at [tree] perform_limit_s = {perform_limit_s:g} s: "
+                "raise the limit or shorten min_duration_s"
+            )
+        still = self.behaviors[0]
+        if still.moves or still.gestures:
+            out.append(
+                f"{self.label(0)} moves or waves (movement_scale {still.movement_scale:g}, "
+                f"antenna_amplitude {still.antenna_amplitude:g}); the paper's intensity 0 has "
+                "only its face and sound"
+            )
+        for key in ("movement_scale", "antenna_amplitude"):
+            sizes = [getattr(b, key) for b in self.behaviors]
+            if any(later < earlier for earlier, later in itertools.pairwise(sizes)):
+                out.append(
+                    f"{key} does not grow with intensity ({', '.join(f'{v:g}' for v in sizes)}); "
+                    "the paper's behaviours grow in size from 0 to 3"
+                )
+        return out
+
     def scaled_moves(self, intensity: int) -> tuple[Move, ...]:
         """The pattern's moves at this behaviour's scale (empty when it does not move)."""
         spec = self[intensity]
@@ -158,7 +190,7 @@ def load_behavior_table(path: str | Path | None = None) -> BehaviorTable:
     else:
         source = str(path)
         try:  # (a FIFO or /dev/zero would hang the read, as for the config file)
-            text = read_settings_file(Path(path)).decode("utf-8")
+            text = read_settings_file(Path(path)).decode("utf-8-sig")  # (a BOM is no text)
         except FileNotFoundError:
             raise BehaviorTableError(f"{source}: no such file") from None
         except NotARegularFile as exc:
@@ -211,7 +243,29 @@ def parse_behavior_table(data: Mapping[str, Any], source: str = "<dict>") -> Beh
             "behavior", f"needs exactly {N_BEHAVIORS} [[behavior]] tables, got {len(specs_data)}"
         )
     specs = [_spec(r, spec, i) for i, spec in enumerate(specs_data)]
+    named: dict[str, int] = {}
+    for spec in specs:
+        if spec.name in named:  # (reports, votes and status tell behaviours by name)
+            r.fail(
+                f"behavior[{spec.intensity}].name",
+                f"{spec.name!r} is behaviour {named[spec.name]}'s name already",
+            )
+        named[spec.name] = spec.intensity
+        for j, m in enumerate(moves if spec.moves else ()):
+            scaled, limit = abs(m.size * spec.movement_scale), _move_limit(m.kind)
+            if scaled > limit:
+                unit = "degrees" if m.kind == "turn" else "mm"
+                r.fail(
+                    f"behavior[{spec.intensity}].movement_scale",
+                    f"{spec.movement_scale:g} makes pattern.moves[{j}] ({m.kind} {m.size:g}) "
+                    f"{scaled:g} {unit}, beyond the {limit} {unit} a move may be (a show that "
+                    "cannot fit the room is broken off at every wall and shown again)",
+                )
     return BehaviorTable(tuple(moves), tuple(specs), source)
+
+
+def _move_limit(kind: str) -> int:
+    return MAX_TURN_DEG if kind == "turn" else MAX_MOVE_MM
 
 
 _SPEC_KEYS = {

@@ -518,7 +518,7 @@ class TreeConfig:
     thanks: str = field(default="Thank you!", metadata=_opt(_not_blank))
     #: The behaviour table (movement, gesture, face, audio per intensity); None = built-in.
     #: A relative path is read from the config file's directory.
-    behaviors_file: str | None = None
+    behaviors_file: str | None = field(default=None, metadata=_opt(_not_blank))
     #: A researcher's own trees: ``"package.module:function"``, called as function(config,
     #: mode) for each mode's root (trees/build.py); None = the paper's trees.
     factory: str | None = field(default=None, metadata=_opt(_factory_name))
@@ -742,7 +742,7 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read it ({exc.strerror or exc})") from None
     try:
-        data = parse_toml(raw.decode("utf-8"))
+        data = parse_toml(raw.decode("utf-8-sig"))  # (a BOM, as some editors save, is no text)
     except UnicodeDecodeError:
         raise ConfigError(source, "", "not UTF-8 text") from None
     except TomlError as exc:

@@ -607,8 +607,8 @@ def check_behavior_table(config: Config) -> Check:
         )
     source = config.tree.behaviors_file or "built-in"
     detail = f"{source}: intensities 0..{len(table) - 1}"
-    capped = table.speed_cap_note(config.robot.speed_limit_mm_s)
-    return Check(name, True, detail if capped is None else f"{detail}; warning: {capped}")
+    notes = table.notes(config.robot.speed_limit_mm_s, config.tree.perform_limit_s)
+    return Check(name, True, "; ".join([detail, *(f"warning: {n}" for n in notes)]))
 
 
 def check_trees(config: Config) -> Check:

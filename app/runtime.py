@@ -495,8 +495,8 @@ class Runtime:
             raise ValueError("a SimWorld only goes with a simulated robot (robot.backend = 'sim')")
         root = build_tree(config, mode)  # checks the mode and the tree before anything opens
         table = configured_behavior_table(config)
-        if (capped := table.speed_cap_note(config.robot.speed_limit_mm_s)) is not None:
-            log.warning("behaviour table %s: %s", table.source, capped)
+        for note in table.notes(config.robot.speed_limit_mm_s, config.tree.perform_limit_s):
+            log.warning("behaviour table %s: %s", table.source, note)
         # (a section for an attribute no plugin provides may be an uninstalled plugin's that a
         # stored map has: checked against the map below)
         plugins = load_plugins(config, keep_unknown_sections=True)

@@ -157,7 +157,62 @@ def test_a_pattern_that_cannot_be_shown_to_a_person_is_refused(moves, message):
     500) would drive the robot into the walls in front of the person."""
     with pytest.raises(BehaviorTableError, match=message):
         parse_behavior_table(_pattern(moves), "behaviors.toml")
-    assert parse_behavior_table(_pattern([{"kind": "forward", "size": 1000}]), "b.toml")
+    assert parse_behavior_table(_pattern([{"kind": "forward", "size": 600}]), "b.toml")
+
+
+def test_a_move_its_scale_makes_too_long_is_refused_naming_the_behaviour():
+    """A 1000 mm move is allowed, but at intensity 3's scale (1.6) it is 1.6 m: in a 2x3 m
+    room every show met a wall, was broken off and started again, for ever."""
+    with pytest.raises(
+        BehaviorTableError,
+        match=r"behavior\[3\]\.movement_scale: 1\.6 makes pattern\.moves\[0\] \(forward 1000\) "
+        r"1600 mm, beyond the 1000 mm a move may be",
+    ):
+        parse_behavior_table(_pattern([{"kind": "forward", "size": 1000}]), "b.toml")
+    turn = _pattern([{"kind": "turn", "size": 500}])
+    with pytest.raises(BehaviorTableError, match=r"\(turn 500\) 800 degrees, beyond the 720"):
+        parse_behavior_table(turn, "b.toml")
+
+
+def test_two_behaviours_of_one_name_are_refused():
+    with pytest.raises(BehaviorTableError, match=r"behavior\[2\]\.name: 'gentle' is behaviour 1"):
+        parse_behavior_table(_table(b2__name="gentle"), "b.toml")
+
+
+@pytest.mark.parametrize(
+    ("change", "note"),
+    [
+        (
+            {"b2__min_duration_s": 60.0},
+            "2 lively (60 s) will be cut short at [tree] perform_limit_s",
+        ),
+        ({"b0__movement_scale": 0.5}, "0 still moves or waves (movement_scale 0.5"),
+        ({"b0__antenna_amplitude": 0.2, "b0__antenna_rate_hz": 1.0}, "0 still moves or waves"),
+        (
+            {"b3__movement_scale": 0.1},
+            "movement_scale does not grow with intensity (0, 0.5, 1, 0.1)",
+        ),
+    ],
+)
+def test_a_table_that_does_what_its_author_may_not_mean_is_warned_about(tmp_path, change, note):
+    """Allowed, but not the paper's behaviours: said by ``affecta doctor`` (and at start)."""
+    import json
+
+    from app.config import config_from_dict
+    from app.doctor import check_behavior_table
+
+    assert parse_behavior_table(_table(), "b.toml").notes(350, 30.0) == []  # (the built-in)
+    data = _table(**change)
+    moves = ", ".join(
+        f'{{kind = "{m["kind"]}", size = {m["size"]}}}' for m in data["pattern"]["moves"]
+    )
+    text = f"[pattern]\nmoves = [{moves}]\n"
+    for spec in data["behavior"]:  # (JSON's strings, numbers and arrays are TOML's too)
+        text += "\n[[behavior]]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in spec.items())
+    table = tmp_path / "table.toml"
+    table.write_text(text)
+    check = check_behavior_table(config_from_dict({"tree": {"behaviors_file": str(table)}}))
+    assert check.ok and f"warning: {note}" in check.detail
 
 
 def test_a_speed_over_the_robots_limit_is_warned_about(tmp_path, caplog):

@@ -143,3 +143,18 @@ def test_the_report_says_what_the_simulated_people_were_made_to_prefer(quick_out
     text = (quick_out / "report.md").read_text()
     assert "## What the simulated people were made to prefer" in text
     assert "tuned so that the paper's rooms come out as the paper found them" in text
+
+
+def test_a_bad_behaviour_table_is_one_line_before_any_run(tmp_path, capsys):
+    table = tmp_path / "table.toml"
+    table.write_text("[pattern\n")
+    config = tmp_path / "affecta.toml"
+    config.write_text('[tree]\nbehaviors_file = "table.toml"\n')
+    out = tmp_path / "out"
+    assert main(["experiment", "--config", str(config), "--quick", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith("affecta: tree.behaviors_file = 'table.toml': ") and "not valid TOML" in err
+    )
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (out / "state").exists()  # (refused before the run, not after it)

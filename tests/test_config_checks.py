@@ -357,3 +357,8 @@ def test_a_multi_dimensional_attribute_takes_one_bounds_pair_per_dimension():
     three = {"room_colour": {"bounds": [[-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]}}
     with pytest.raises(ConfigError, match=r"room_colour\.bounds: .*3 bounds pairs for its 2"):
         load_plugins(config_from_dict({"attributes": three}), autoload=False)
+
+
+def test_an_empty_behaviour_table_name_is_a_config_error():
+    with pytest.raises(ConfigError, match=r"tree\.behaviors_file: must not be empty"):
+        config_from_dict({"tree": {"behaviors_file": ""}})

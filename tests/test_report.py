@@ -464,3 +464,31 @@ def test_a_room_without_votes_gets_no_sentence_about_its_votes_disagreeing_with_
     voted_1 = {"room": "6x5", "best_behavior": 1, "map": map_names_2}
     (sentence,) = _map_disagreement({"a": unvoted, "b": voted_1})
     assert "In 6x5 the map names 2 where the room's own votes name 1" in sentence
+
+
+def _renamed_table_config(tmp_path: Path) -> Path:
+    """A config naming a copy of the built-in table with every behaviour renamed."""
+    from importlib.resources import files
+
+    text = (files("app.data") / "behaviors.toml").read_text(encoding="utf-8")
+    for old, new in (("still", "calm"), ("gentle", "soft"), ("lively", "bouncy")):
+        text = text.replace(f'name = "{old}"', f'name = "{new}"')
+    text = text.replace('name = "exuberant"', 'name = "wild"')
+    (tmp_path / "renamed.toml").write_bytes(b"\xef\xbb\xbf" + text.encode())  # (with a BOM)
+    config = tmp_path / "affecta.toml"
+    config.write_text('[tree]\nbehaviors_file = "renamed.toml"\n')
+    return config
+
+
+def test_the_report_names_the_behaviours_as_the_robots_table_does(state, tmp_path, capsys):
+    config = _renamed_table_config(tmp_path)
+    out = tmp_path / "report"
+    assert main(["report", "--config", str(config), "--state", str(state), "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    for name in ("calm", "soft", "bouncy", "wild"):
+        assert name in text
+    assert "lively" not in text and "exuberant" not in text
+    assert main(["status", "--config", str(config), "--state", str(state)]) == 0
+    assert "best behaviour" in (said := capsys.readouterr().out) and (
+        " calm " in said or " soft " in said or " bouncy " in said or " wild " in said
+    )

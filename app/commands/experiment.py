@@ -109,9 +109,10 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str) -> int:
 
+    from app.behavior_table import BehaviorTableError
     from app.experiment.outdir import check_report_targets, output_dir
     from app.experiment.protocol import ProtocolError, run_protocol
-    from app.experiment.report import REPORT_FILE, REPORT_FILES, write_run
+    from app.experiment.report import REPORT_FILE, REPORT_FILES, behaviour_names, write_run
 
     try:
         out = output_dir(args.out)
@@ -121,6 +122,10 @@ def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str)
     state = out / "state"
     if state.exists() and any(state.iterdir()):
         raise UserError(f"{state} already holds a run; choose another --out or remove it")
+    try:  # (the names the report gives, and a bad table refused before minutes of run)
+        labels = behaviour_names(config)
+    except BehaviorTableError as exc:
+        raise UserError(str(exc)) from None
     t0 = time.perf_counter()
     try:
         run = run_protocol(
@@ -134,7 +139,7 @@ def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str)
     except ProtocolError as exc:
         raise UserError(str(exc)) from None
     try:
-        summary = write_run(run, out)
+        summary = write_run(run, out, labels)
     except (ValueError, OSError) as exc:
         raise UserError(f"{out}: cannot write the report: {exc}") from None
     wall = time.perf_counter() - t0

@@ -58,7 +58,7 @@ def parse_validation(text: str) -> tuple[int, int]:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from app.experiment.report import REPORT_FILE, write_store_report
+    from app.experiment.report import REPORT_FILE, behaviour_names, write_store_report
 
     votes = parse_validation(args.validation) if args.validation is not None else None
     config = config_from_args(args)
@@ -78,6 +78,7 @@ def _report(args: argparse.Namespace) -> int:
             validation_votes=votes,
             # the strategy that chose the store's pairs names each node's best, as the robot does
             strategy_for=lambda store: strategy_for_store(store, config),
+            labels=behaviour_names(config),  # (the robot's table: what its people saw)
         )
     except (StoreError, ValueError) as exc:
         raise UserError(str(exc)) from None

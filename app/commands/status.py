@@ -49,7 +49,7 @@ def _status(args: argparse.Namespace) -> int:
         print(json.dumps(data, indent=2))
         return 0
     print(f"state: {state}")
-    print(format_summary(data))
+    print(format_summary(data, _labels(args)))
     rows = data["vote_counts"]
     if rows:
         print(f"{'room':<8}{'behaviour':>10}{'shown':>7}{'votes':>7}{'wins':>6}{'fitness':>9}")
@@ -82,3 +82,15 @@ def _transitions(state: object, args: argparse.Namespace) -> int:
             run = "" if t.run is None else f"run {t.run:<4} "
             print(f"{run}{t.t:10.3f}s  tick {t.tick:>7}  {t.node:<20} {t.old:>8} -> {t.new}")
     return 0
+
+
+def _labels(args: argparse.Namespace) -> dict[int, str]:
+    """The behaviours' names in the config's table ("2 lively", as ``simulate`` says them);
+    none when that table cannot be read (status still shows what was learned)."""
+    from app.behavior_table import BehaviorTableError, configured_behavior_table
+
+    try:
+        table = configured_behavior_table(config_from_args(args))
+    except (BehaviorTableError, UserError):
+        return {}
+    return {b: table.label(b) for b in range(len(table))}

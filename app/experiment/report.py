@@ -24,6 +24,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from app.config import Config
 from app.context_map import ContextMap
 from app.experiment import figures
 from app.experiment.outdir import output_dir, staged_report
@@ -55,12 +56,13 @@ BEHAVIOR_MAP_FILE = "behavior_map.png"
 REPORT_FILES = (CONTEXT_MAP_FILE, FITNESS_FILE, BEHAVIOR_MAP_FILE, SUMMARY_FILE, REPORT_FILE)
 
 
-def behaviour_names() -> dict[int, str]:
-    """Intensity -> the built-in behaviour table's name ("lively")."""
-    from app.behavior_table import load_behavior_table
+def behaviour_names(config: Config | None = None) -> dict[int, str]:
+    """Intensity -> the behaviour's name ("lively") in ``config``'s table (``[tree]
+    behaviors_file``; the built-in one without a config), as the vote page named it."""
+    from app.behavior_table import configured_behavior_table
 
-    table = load_behavior_table(None)
-    return {b: table[b].name for b in range(4)}
+    table = configured_behavior_table(config if config is not None else Config())
+    return {b: table[b].name for b in range(len(table))}
 
 
 def _pct(x: float | None) -> str:
@@ -233,11 +235,14 @@ def _room_table(stats: Sequence[RoomStats], labels: Mapping[int, str]) -> list[s
 # One run
 
 
-def write_run(run: ProtocolRun, out: str | Path) -> dict[str, Any]:
-    """``summary.json``, the figures and ``report.md`` of ``run`` in ``out``; the summary."""
+def write_run(
+    run: ProtocolRun, out: str | Path, labels: Mapping[int, str] | None = None
+) -> dict[str, Any]:
+    """``summary.json``, the figures and ``report.md`` of ``run`` in ``out``; the summary.
+    ``labels``: the behaviours' names (:func:`behaviour_names` of the run's config)."""
     out = output_dir(out)
     summary = experiment_summary(run)
-    labels = behaviour_names()
+    labels = labels if labels is not None else behaviour_names()
     p = run.protocol
     with (
         staged_report(out, REPORT_FILES) as stage,
@@ -532,8 +537,10 @@ def write_store_report(
     *,
     validation_votes: tuple[int, int] | None = None,
     strategy_for: Callable[[Store], Strategy] | None = None,
+    labels: Mapping[int, str] | None = None,
 ) -> dict[str, Any]:
-    """The figures, ``summary.json`` and ``report.md`` of the store in ``state_dir``.
+    """The figures, ``summary.json`` and ``report.md`` of the store in ``state_dir``;
+    ``labels``: the behaviours' names (:func:`behaviour_names` of the robot's config).
 
     Rooms are the labels the store recorded. ``validation_votes`` = (preferred, observers)
     from a lab's own validation study adds the exact one-sided binomial test.
@@ -543,7 +550,7 @@ def write_store_report(
     :func:`app.learning.empirical_best`).
     """
     out = output_dir(out)
-    labels = behaviour_names()
+    labels = labels if labels is not None else behaviour_names()
     with staged_report(out, REPORT_FILES) as stage:
         with (
             Store.open(store_path(state_dir), create=False, readonly=True) as store,
