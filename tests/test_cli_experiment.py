@@ -158,3 +158,17 @@ def test_a_bad_behaviour_table_is_one_line_before_any_run(tmp_path, capsys):
     )
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (out / "state").exists()  # (refused before the run, not after it)
+
+
+def test_a_dead_worker_is_one_line_that_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    import app.experiment.repeats as repeats
+
+    def dies(*args, **kwargs):
+        raise repeats.WorkerDied("a worker process died (killed, or out of memory?) ...")
+
+    monkeypatch.setattr(repeats, "run_repeats", dies)
+    argv = ["experiment", "--quick", "--repeats", "2", "--out", str(tmp_path / "o"), "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affecta: a worker process died") and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1

@@ -277,3 +277,28 @@ def test_the_maps_findings_are_counted_apart_from_the_votes_and_shown_in_the_tab
     text = repeats_markdown({"aggregate": aggregate(runs), "strategies": ["s"], "seeds": [1, 2]})
     assert "| the map names 1 in 2x3 | 1/2 = 50.0%" in text
     assert "| the map names 2 in 6x5 | 2/2 = 100.0%" in text
+
+
+def _dies_on_seed_2(job):
+    """A worker job (run in a worker process): seed 2's kills its own process, as the OOM
+    killer would."""
+    import os
+    import signal
+
+    if job[1] == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return [{"strategy": job[0][0], "seed": job[1]}]
+
+
+def test_a_killed_worker_stops_the_repeat_with_a_clear_error_instead_of_hanging(tmp_path):
+    from app.experiment.repeats import WorkerDied, _run_in_pool
+
+    todo = [(("s",), seed, {}, str(tmp_path), None) for seed in (1, 2)]
+    results: dict = {}
+    with pytest.raises(
+        WorkerDied,
+        match=r"a worker process died \(killed, or out of memory\?\) during (one of )?seeds? .*2",
+    ) as caught:
+        _run_in_pool(_dies_on_seed_2, todo, 2, results, None, 2, tmp_path)
+    assert "run the same command again to resume" in str(caught.value)
+    assert str(tmp_path / "runs") in str(caught.value)

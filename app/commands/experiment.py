@@ -162,7 +162,7 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
     from pathlib import Path
 
     from app.experiment.protocol import ProtocolError
-    from app.experiment.repeats import aggregate, run_repeats
+    from app.experiment.repeats import WorkerDied, aggregate, run_repeats
     from app.experiment.report import REPORT_FILE, write_repeats
 
     if args.repeats < 1:
@@ -193,7 +193,7 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
             jobs=jobs,
             progress=progress,
         )
-    except ProtocolError as exc:
+    except (ProtocolError, WorkerDied) as exc:
         raise UserError(str(exc)) from None
     except ValueError as exc:  # (a bad --out, a run file that is a directory)
         raise UserError(str(exc)) from None

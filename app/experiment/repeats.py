@@ -1,12 +1,12 @@
 """Many seeds of the protocol per strategy, in parallel, and how often the paper's findings hold.
 
 Each (strategy, seed) is one full run of the protocol in its own temporary state directory;
-the strategies of one seed run in one :class:`multiprocessing.pool.Pool` worker (one process
-per core by default: the robot loop is single-threaded Python), which runs their common phase
-one once (:func:`~app.experiment.protocol.run_protocols`). Each run's ``summary.json`` data
-is written to ``OUT/runs/STRATEGY-SEED.json`` as soon as it finishes, so an interrupted repeat
-resumes where it stopped (finished runs are read back, not run again) and the aggregate can
-be recomputed from the files alone (:func:`aggregate`).
+the strategies of one seed run in one :class:`~concurrent.futures.ProcessPoolExecutor` worker
+(one process per core by default: the robot loop is single-threaded Python), which runs
+their common phase one once (:func:`~app.experiment.protocol.run_protocols`). Each run's
+``summary.json`` data is written to ``OUT/runs/STRATEGY-SEED.json`` as soon as it finishes,
+so an interrupted repeat resumes where it stopped (finished runs are read back, not run
+again) and the aggregate can be recomputed from the files alone (:func:`aggregate`).
 
 Per strategy the aggregate gives how often each finding holds (best behaviour 2 in the large
 room, 1 in the small room, a significant validation, all three) with 95% Wilson intervals,
@@ -24,6 +24,8 @@ import multiprocessing
 import os
 import tempfile
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -90,6 +92,10 @@ MEAN_RANGE: dict[str, tuple[float, float]] = {
     "validation_regret": (0.0, 0.5),
     "preferred_rate": (0.0, 1.0),
 }
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended without handing back its runs (SIGKILL, the OOM killer)."""
 
 
 def run_file(out: Path, strategy: str, seed: int) -> Path:
@@ -235,10 +241,7 @@ def run_repeats(
             finished = map(one_run, todo)
             _collect(finished, results, progress, total)
         else:
-            with _worker_context().Pool(
-                jobs, initializer=_one_thread_per_worker, maxtasksperchild=10
-            ) as pool:
-                _collect(pool.imap_unordered(one_run, todo), results, progress, total)
+            _run_in_pool(one_run, todo, jobs, results, progress, total, out)
     return {s: [results[(s, seed)] for seed in seeds] for s in strategies}
 
 
@@ -268,6 +271,70 @@ def _one_thread_per_worker() -> None:
         cv2.setNumThreads(1)
     except ImportError:  # (the detector then fails with its own message)
         pass
+
+
+def _run_in_pool(
+    work: Callable[[Job], list[dict[str, Any]]],
+    todo: list[Job],
+    workers: int,
+    results: dict[tuple[str, int], dict[str, Any]],
+    progress: Callable[[dict[str, Any], int, int], None] | None,
+    total: int,
+    out: Path,
+) -> None:
+    """``work`` on every job in ``workers`` processes, each result collected as it comes.
+
+    A :class:`ProcessPoolExecutor`, not a :class:`multiprocessing.pool.Pool`: when a worker
+    is killed (SIGKILL, the OOM killer) the pool's ``imap_unordered`` waits for its result
+    for ever, while the executor marks the pool broken and every pending job failed, which
+    becomes :class:`WorkerDied` (the finished runs are on disk already; the next call
+    resumes). On any other way out (Ctrl-C, SIGTERM, a failing run) the workers are
+    terminated, not waited for: a run can take minutes.
+    """
+    pool = ProcessPoolExecutor(
+        workers,
+        mp_context=_worker_context(),
+        initializer=_one_thread_per_worker,
+        max_tasks_per_child=10,  # (the simulation's caches do not grow without bound)
+    )
+    pending: dict[Future[list[dict[str, Any]]], Job] = {}
+    try:
+        pending = {pool.submit(work, job): job for job in todo}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                try:
+                    summaries = future.result()
+                except BrokenProcessPool:
+                    # (every unfinished job fails at once: which one's worker died is not
+                    # known, so all of their seeds are named)
+                    seeds = sorted({j[1] for j in pending.values()})
+                    shown = ", ".join(str(seed) for seed in seeds[:5])
+                    more = f" and {len(seeds) - 5} more" if len(seeds) > 5 else ""
+                    during = f"seed {shown}" if len(seeds) == 1 else f"one of seeds {shown}"
+                    raise WorkerDied(
+                        f"a worker process died (killed, or out of memory?) during {during}"
+                        f"{more}; the {len(results)} finished runs are kept in "
+                        f"{out / 'runs'}: run the same command again to resume"
+                    ) from None
+                del pending[future]
+                _collect([summaries], results, progress, total)
+    except BaseException:
+        _stop(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Drop the jobs not started and end the workers now (``shutdown`` alone would wait for
+    the running ones)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=5)
 
 
 def _collect(
@@ -393,6 +460,7 @@ __all__ = [
     "MAP_FINDINGS",
     "MEANS",
     "MORE_FINDINGS",
+    "WorkerDied",
     "aggregate",
     "one_run",
     "run_file",
