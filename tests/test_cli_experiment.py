@@ -172,3 +172,23 @@ def test_a_dead_worker_is_one_line_that_says_how_to_resume(tmp_path, capsys, mon
     err = capsys.readouterr().err
     assert err.startswith("affecta: a worker process died") and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_run_file_that_cannot_be_written_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    real = Path.write_text
+
+    def write_text(self, *args, **kwargs):
+        if self.suffix == ".part":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", write_text)
+    out = tmp_path / "o"
+    argv = ["experiment", "--quick", "--repeats", "1", "--strategy", "paper", "--jobs", "1"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"affecta: {out}: cannot write a run's summary: ") and "No space" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1

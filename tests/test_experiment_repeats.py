@@ -302,3 +302,24 @@ def test_a_killed_worker_stops_the_repeat_with_a_clear_error_instead_of_hanging(
         _run_in_pool(_dies_on_seed_2, todo, 2, results, None, 2, tmp_path)
     assert "run the same command again to resume" in str(caught.value)
     assert str(tmp_path / "runs") in str(caught.value)
+
+
+def test_a_run_file_that_cannot_be_written_leaves_no_part_file(tmp_path, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    real = Path.write_text
+
+    def write_text(self, *args, **kwargs):
+        if self.suffix == ".part":
+            real(self, "{")  # (a disk fills mid-write: part of the file is there)
+            full(self)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", write_text)
+    with pytest.raises(OSError, match="No space left"):
+        run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)
+    assert list((tmp_path / "runs").iterdir()) == []

@@ -197,6 +197,8 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
         raise UserError(str(exc)) from None
     except ValueError as exc:  # (a bad --out, a run file that is a directory)
         raise UserError(str(exc)) from None
+    except OSError as exc:  # (a full disk, a read-only runs/: the finished runs are kept)
+        raise UserError(f"{out}: cannot write a run's summary: {exc}") from None
     aggregated = aggregate(runs)
     try:
         write_repeats(runs, aggregated, out, wall_s=time.perf_counter() - t0, jobs=jobs)

@@ -124,8 +124,12 @@ def one_run(job: Job) -> list[dict[str, Any]]:
         path = run_file(Path(out), run.strategy, seed)
         path.parent.mkdir(parents=True, exist_ok=True)
         part = path.with_suffix(".part")
-        part.write_text(json.dumps(summary, indent=1), encoding="utf-8")
-        os.replace(part, path)  # a finished file is a whole file
+        try:
+            part.write_text(json.dumps(summary, indent=1), encoding="utf-8")
+            os.replace(part, path)  # a finished file is a whole file
+        except OSError:  # (a full disk: no half-written .part left behind to fill it more)
+            part.unlink(missing_ok=True)
+            raise
         summaries.append(summary)
 
     with tempfile.TemporaryDirectory(prefix=f"affecta-{seed}-") as tmp:
