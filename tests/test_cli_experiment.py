@@ -192,3 +192,20 @@ def test_a_run_file_that_cannot_be_written_is_one_line(tmp_path, capsys, monkeyp
     err = capsys.readouterr().err
     assert err.startswith(f"affecta: {out}: cannot write a run's summary: ") and "No space" in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_runs_of_another_experiment_are_one_line_and_kept(tmp_path, capsys):
+    out = tmp_path / "o"
+    argv = ["experiment", "--quick", "--repeats", "1", "--strategy", "paper", "--jobs", "1"]
+    argv += ["--quiet", "--out", str(out)]
+    assert main(argv) == 0
+    path = out / "runs" / "paper-1.json"
+    data = json.loads(path.read_text())
+    data["protocol"]["observers"] += 1  # (as a run made with another protocol)
+    path.write_text(json.dumps(data))
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "holds runs of another config or protocol (paper-1.json)" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert json.loads(path.read_text()) == data

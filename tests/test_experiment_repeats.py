@@ -134,12 +134,33 @@ def test_repeats_run_in_processes_and_resume_from_their_files(tmp_path):
     assert "4 of 4 runs were read back from `runs/`" in (tmp_path / "report.md").read_text()
 
 
-def test_a_cached_run_of_another_protocol_is_run_again(tmp_path):
-    path = run_file(tmp_path, "paper", 3)
-    path.parent.mkdir(parents=True)
-    path.write_text(json.dumps({"seed": 3, "strategy": "paper", "protocol": {"other": 1}}))
-    runs = run_repeats(["paper"], [3], tmp_path, protocol=TINY, jobs=1)
-    assert runs["paper"][0]["protocol"]["explore_samples"] == 1
+@pytest.mark.parametrize(
+    "change",
+    [
+        pytest.param(lambda s: s["protocol"].update(explore_samples=9), id="another protocol"),
+        pytest.param(lambda s: s["base_config"].update(extra=1), id="another config"),
+        pytest.param(
+            lambda s: s["people_model"]["rooms"]["6x5"].update(true_best=3),
+            id="another people's model",
+        ),
+    ],
+)
+def test_a_cached_run_of_another_experiment_is_refused_not_overwritten(
+    tmp_path, monkeypatch, change
+):
+    """Another protocol's, config's or preference model's run is a result: running the seed
+    again would overwrite it, so the repeat stops before any run and says what to do."""
+    run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)
+    path = run_file(tmp_path, "paper", 1)
+    data = json.loads(path.read_text())
+    change(data)
+    path.write_text(json.dumps(data))
+    before = path.read_text()
+    _no_runs(monkeypatch)
+    with pytest.raises(ValueError, match=r"runs holds runs of another config or protocol") as e:
+        run_repeats(["paper"], [1, 2], tmp_path, protocol=TINY, jobs=1)
+    assert "(paper-1.json): use another --out, or remove them" in str(e.value)
+    assert path.read_text() == before
 
 
 def test_bad_arguments_are_refused(tmp_path):
@@ -178,6 +199,8 @@ def test_a_run_file_that_is_a_directory_is_refused_before_any_run(tmp_path, monk
         pytest.param(lambda s: s.update(seed=s["seed"] + 1), id="another seed's run"),
         pytest.param(lambda s: s.update(strategy="uniform"), id="another strategy's run"),
         pytest.param(lambda s: s.pop("findings"), id="no findings"),
+        pytest.param(lambda s: s.pop("protocol"), id="no protocol"),
+        pytest.param(lambda s: s.pop("people_model"), id="no people's model"),
         pytest.param(lambda s: s["findings"].pop("small_map_is_1"), id="from before the map's"),
         pytest.param(lambda s: s["validation"].update(observers=0), id="no observers"),
         pytest.param(lambda s: s["regret"].update(weak_mean="x"), id="regret not a number"),

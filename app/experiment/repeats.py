@@ -204,7 +204,9 @@ def run_repeats(
     """Every (strategy, seed) run (resumed from ``out/runs``); the summaries per strategy.
 
     ``base_config`` is the config the experiment's is made from (default: the defaults);
-    a cached run made from another config or protocol is run again. ``jobs`` worker
+    a cached run made from another config, protocol or model of the simulated people is
+    refused (ValueError, before any run): it is a result, which running it again would
+    overwrite. A run file that is damaged or holds another run is run again. ``jobs`` worker
     processes (default: the machine's cores); ``progress(summary, done, total)`` after each
     run.
     """
@@ -219,6 +221,8 @@ def run_repeats(
     fields = asdict(protocol)
     results: dict[tuple[str, int], dict[str, Any]] = {}
     fingerprint = _config_fingerprint(base_config)
+    people = _people_model(protocol)
+    foreign: list[Path] = []
     todo: list[Job] = []
     for seed in seeds:  # seed by seed, so an interrupted repeat compares like with like
         missing = []
@@ -226,14 +230,22 @@ def run_repeats(
             path = run_file(out, strategy, seed)
             if path.exists() and not path.is_file():
                 raise ValueError(f"{path}: is not a file (a run's summary goes there); remove it")
-            cached = _read_cached(path, fields, fingerprint, strategy, seed)
-            if cached is not None:
+            cached, other = _read_cached(path, fields, fingerprint, people, strategy, seed)
+            if other:
+                foreign.append(path)
+            elif cached is not None:
                 cached["resumed"] = True  # (read back, not run: the wall time is not this one's)
                 results[(strategy, seed)] = cached
             else:
                 missing.append(strategy)
         if missing:  # one job per seed: its strategies share phase one
             todo.append((tuple(missing), seed, fields, str(out), base_config))
+    if foreign:  # (before any run: running them again would overwrite results)
+        more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+        raise ValueError(
+            f"{out / 'runs'} holds runs of another config or protocol ({foreign[0].name}"
+            f"{more}): use another --out, or remove them to run them again"
+        )
     total = len(strategies) * len(seeds)
     if results:
         log.info("repeats: %d of %d runs already in %s", len(results), total, out / "runs")
@@ -359,29 +371,59 @@ def _config_fingerprint(base: Config | None) -> Any:
     return json.loads(json.dumps(config_to_dict(base if base is not None else Config())))
 
 
+def _people_model(protocol: Protocol) -> Any:
+    """What the simulated people are made to prefer under ``protocol``, as a run file holds
+    it (``people_model``): a run made with another preference model is another experiment."""
+    from app.experiment.summary import planted
+    from app.sim.people import PreferenceModel
+
+    return json.loads(json.dumps(planted(PreferenceModel(), protocol)))
+
+
 def _read_cached(
-    path: Path, protocol_fields: dict[str, Any], fingerprint: Any, strategy: str, seed: int
-) -> dict[str, Any] | None:
-    """A finished run's summary, if it is there, was run with the same protocol and config,
-    is the run its name says, and holds what :func:`aggregate` reads (else it is run again)."""
+    path: Path,
+    protocol_fields: dict[str, Any],
+    fingerprint: Any,
+    people: Any,
+    strategy: str,
+    seed: int,
+) -> tuple[dict[str, Any] | None, bool]:
+    """``(summary, False)`` for a finished run that can be counted as (strategy, seed);
+    ``(None, True)`` for the run file of another config, protocol or people's model, which
+    must not be overwritten; ``(None, False)`` when there is nothing to keep (no file, an
+    unreadable or damaged one, another run's): it is run again.
+
+    A file says it is of another experiment by stating another one; one that lacks the
+    statement is damaged or from before it was written (not a result to keep)."""
     if not path.is_file():
-        return None
+        return None, False
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         log.warning("%s is unreadable; running it again", path)
-        return None
-    if not isinstance(data, dict) or data.get("protocol") != protocol_fields:
-        log.info("%s was run with another protocol; running it again", path)
-        return None
-    if data.get("base_config") != fingerprint:
-        log.info("%s was run with another config; running it again", path)
-        return None
+        return None, False
+    if not isinstance(data, dict):
+        log.warning("%s holds no run summary; running it again", path)
+        return None, False
+    if data.get("strategy") != strategy or data.get("seed") != seed:
+        log.warning("%s %s; running it again", path, _unusable(data, strategy, seed))
+        return None, False
+    for key, current in (
+        ("protocol", protocol_fields),
+        ("base_config", fingerprint),
+        ("people_model", people),
+    ):
+        if key not in data:
+            log.warning("%s lacks its %s; running it again", path, key)
+            return None, False
+        if data[key] != current:
+            log.warning("%s was made with another %s", path, key)
+            return None, True
     problem = _unusable(data, strategy, seed)
     if problem is not None:
         log.warning("%s %s; running it again", path, problem)
-        return None
-    return data
+        return None, False
+    return data, False
 
 
 def _unusable(data: dict[str, Any], strategy: str, seed: int) -> str | None:
