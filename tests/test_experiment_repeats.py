@@ -204,6 +204,30 @@ def test_a_run_file_that_is_a_directory_is_refused_before_any_run(tmp_path, monk
         pytest.param(lambda s: s["findings"].pop("small_map_is_1"), id="from before the map's"),
         pytest.param(lambda s: s["validation"].update(observers=0), id="no observers"),
         pytest.param(lambda s: s["regret"].update(weak_mean="x"), id="regret not a number"),
+        pytest.param(
+            lambda s: s["findings"].update(large_best_is_2=not s["findings"]["large_best_is_2"]),
+            id="a finding its votes contradict",
+        ),
+        pytest.param(
+            lambda s: s["findings"].update(small_map_is_1=not s["findings"]["small_map_is_1"]),
+            id="a map finding its map contradicts",
+        ),
+        pytest.param(
+            lambda s: s["validation"].update(
+                p_value=0.9 if s["findings"]["validation_significant"] else 0.001
+            ),
+            id="a p value its finding contradicts",
+        ),
+        pytest.param(
+            lambda s: s["findings"].update(all=not s["findings"]["all"]),
+            id="'all three' the three contradict",
+        ),
+        pytest.param(lambda s: s["training"].pop("large"), id="no training numbers"),
+        pytest.param(
+            lambda s: s["validation"].update(preferred=s["validation"]["observers"] + 1),
+            id="more preferring than observers",
+        ),
+        pytest.param(lambda s: s["regret"].update(weak_mean=0.7), id="a regret above 1/2"),
     ],
 )
 def test_a_cached_run_file_that_cannot_be_counted_is_run_again(tmp_path, damage):

@@ -32,8 +32,8 @@ from typing import Any
 
 from app.config import Config, config_to_dict
 from app.experiment.outdir import check_report_targets, output_dir
-from app.experiment.protocol import Protocol
-from app.experiment.summary import room_difference
+from app.experiment.protocol import ALPHA, Protocol
+from app.experiment.summary import PAPER, room_difference
 from app.stats import mean_ci, wilson_interval
 
 log = logging.getLogger(__name__)
@@ -455,7 +455,45 @@ def _unusable(data: dict[str, Any], strategy: str, seed: int) -> str | None:
         return "lacks the regret figures"
     if any(v is not None and not isinstance(v, (int, float)) for v in values):
         return "holds regret figures that are not numbers"
+    if validation["preferred"] < 0 or validation["preferred"] > validation["observers"]:
+        return "holds more observers preferring the pick than there were observers"
+    for (key, _, _), value in zip(MEANS, values, strict=True):
+        low, high = MEAN_RANGE[key]
+        if value is not None and not low <= value <= high:  # (NaN is not in range either)
+            return f"holds a {key} of {value}, which is not in [{low}, {high}]"
+    derived = _derived_findings(data)
+    if derived is None:
+        return "lacks the numbers its findings come from"
+    if any(findings[key] != holds for key, holds in derived.items()):
+        return "holds findings its own numbers contradict"
     return None
+
+
+def _derived_findings(data: dict[str, Any]) -> dict[str, bool] | None:
+    """The stored findings as a run's own numbers give them (as
+    :func:`~app.experiment.summary.experiment_summary` derives them), or None without the
+    numbers: a file whose flags say otherwise was edited by hand or is damaged, and counting
+    its flags would count what was never measured."""
+    try:
+        large, small = data["training"]["large"], data["training"]["small"]
+        p_value = data["validation"]["p_value"]
+        if isinstance(p_value, bool) or not isinstance(p_value, (int, float)):
+            return None
+        derived = {
+            "large_best_is_2": large["best_behavior"] == PAPER["large"]["best"],
+            "small_best_is_1": small["best_behavior"] == PAPER["small"]["best"],
+            "validation_significant": p_value < ALPHA,
+            "large_map_is_2": large["map"]["best_behavior"] == PAPER["large"]["best"],
+            "small_map_is_1": small["map"]["best_behavior"] == PAPER["small"]["best"],
+        }
+    except (KeyError, TypeError):
+        return None
+    derived["all"] = (
+        derived["large_best_is_2"]
+        and derived["small_best_is_1"]
+        and derived["validation_significant"]
+    )
+    return derived
 
 
 def aggregate(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
