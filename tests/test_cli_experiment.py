@@ -83,7 +83,9 @@ def test_repeats_from_the_command_line(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["strategies"] == ["paper"] and s["seeds"] == [1]
     assert s["aggregate"]["paper"]["runs"] == 1
-    assert "How often the paper's findings hold" in (out / "report.md").read_text()
+    text = (out / "report.md").read_text()
+    assert "How often the paper's findings hold" in text
+    assert "REDUCED protocol" in text and "the full protocol" not in text  # (--quick)
 
 
 def test_an_out_that_is_a_file_is_refused_before_the_run(tmp_path, capsys):

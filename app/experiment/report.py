@@ -463,10 +463,21 @@ def repeats_markdown(summary: Mapping[str, Any]) -> str:
     agg = summary["aggregate"]
     strategies = summary["strategies"]
     n = len(summary["seeds"])
+    # (as the one-run report: a --quick repeat's findings are not the paper's protocol's)
+    stated = summary.get("protocol")
+    reduced = stated is not None and stated != dataclasses.asdict(Protocol())
+    protocol = (
+        "**the REDUCED protocol** (`--quick`: a check of the pipeline, not the paper's counts)"
+        if reduced
+        else "the full protocol"
+        if stated is not None
+        else "the protocol"
+    )
     lines = [
-        f"# Affecta-Context: the paper's experiment over {n} seeds per strategy",
+        f"# Affecta-Context: the paper's experiment over {n} seeds per strategy"
+        + (", REDUCED protocol: --quick" if reduced else ""),
         "",
-        f"Strategies: {', '.join(f'`{s}`' for s in strategies)}. Each run is the full protocol "
+        f"Strategies: {', '.join(f'`{s}`' for s in strategies)}. Each run is {protocol} "
         "(docs/experiment.md); per-run summaries are in `runs/`.",
         "",
         "## How often the paper's findings hold (95% Wilson interval)",
