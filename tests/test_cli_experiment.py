@@ -86,6 +86,19 @@ def test_repeats_from_the_command_line(tmp_path, capsys):
     text = (out / "report.md").read_text()
     assert "How often the paper's findings hold" in text
     assert "REDUCED protocol" in text and "the full protocol" not in text  # (--quick)
+    assert s["jobs"] == 1 and "with 1 process." in text
+
+
+def test_the_report_gives_the_processes_used_not_the_ones_asked_for(tmp_path, capsys):
+    """One run on --jobs 8 uses one process: 8 would misstate what the wall time bought."""
+    out = tmp_path / "rep"
+    argv = ["experiment", "--quick", "--repeats", "1", "--strategy", "paper", "--jobs", "8"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "summary.json").read_text())["jobs"] == 1
+    assert "with 1 process." in (out / "report.md").read_text()
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0  # every run read back
+    assert json.loads((out / "summary.json").read_text())["jobs"] == 0
+    assert "(no run made)" in (out / "report.md").read_text()
 
 
 def test_an_out_that_is_a_file_is_refused_before_the_run(tmp_path, capsys):

@@ -172,6 +172,7 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
     strategies = parse_strategies(args.strategy, "paper,thompson")
     seeds = list(range(args.seed, args.seed + args.repeats))
     jobs = args.jobs or os.cpu_count() or 1
+    used = [jobs]  # (the processes the runs used: fewer when fewer runs were left to make)
     out = Path(args.out)
     t0 = time.perf_counter()
 
@@ -192,6 +193,7 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
             base_config=config,
             jobs=jobs,
             progress=progress,
+            started=lambda workers: used.__setitem__(0, workers),
         )
     except (ProtocolError, WorkerDied) as exc:
         raise UserError(str(exc)) from None
@@ -201,7 +203,7 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
         raise UserError(f"{out}: cannot write a run's summary: {exc}") from None
     aggregated = aggregate(runs)
     try:
-        write_repeats(runs, aggregated, out, wall_s=time.perf_counter() - t0, jobs=jobs)
+        write_repeats(runs, aggregated, out, wall_s=time.perf_counter() - t0, jobs=used[0])
     except (ValueError, OSError) as exc:
         raise UserError(f"{out}: cannot write the report: {exc}") from None
     for strategy in strategies:

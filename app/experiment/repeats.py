@@ -200,6 +200,7 @@ def run_repeats(
     base_config: Config | None = None,
     jobs: int | None = None,
     progress: Callable[[dict[str, Any], int, int], None] | None = None,
+    started: Callable[[int], None] | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Every (strategy, seed) run (resumed from ``out/runs``); the summaries per strategy.
 
@@ -207,8 +208,10 @@ def run_repeats(
     a cached run made from another config, protocol or model of the simulated people is
     refused (ValueError, before any run): it is a result, which running it again would
     overwrite. A run file that is damaged or holds another run is run again. ``jobs`` worker
-    processes (default: the machine's cores); ``progress(summary, done, total)`` after each
-    run.
+    processes at most (default: the machine's cores); ``started(workers)`` with the number
+    of processes the runs left to make actually use (fewer when fewer jobs are left; 0 when
+    every run was read back), which is what the report's wall time was spent on;
+    ``progress(summary, done, total)`` after each run.
     """
     if not strategies or not seeds:
         raise ValueError("need at least one strategy and one seed")
@@ -252,6 +255,8 @@ def run_repeats(
     workers = jobs or os.cpu_count() or 1
     todo = plan_jobs(todo, workers)
     jobs = min(workers, max(1, len(todo)))
+    if started is not None:
+        started(jobs if todo else 0)
     if todo:
         if jobs == 1:
             finished = map(one_run, todo)

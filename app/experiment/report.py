@@ -527,7 +527,15 @@ def repeats_markdown(summary: Mapping[str, Any]) -> str:
         "prefers the true best over the robot's validation pick.",
     ]
     if summary.get("wall_s") is not None:
-        wall = f"Wall time: {summary['wall_s']:.0f} s with {summary['jobs']} processes"
+        jobs = summary.get("jobs")
+        used = (
+            ""
+            if jobs is None
+            else " (no run made)"
+            if jobs == 0
+            else f" with {jobs} process{'es' if jobs != 1 else ''}"
+        )
+        wall = f"Wall time: {summary['wall_s']:.0f} s{used}"
         resumed, total = summary.get("resumed_runs", 0), summary.get("total_runs", 0)
         if resumed:
             wall += (
