@@ -53,6 +53,8 @@ def test_a_second_run_into_the_same_out_is_refused(quick_out, capsys):
         (["--jobs", "2"], "--jobs goes with --repeats"),
         (["--repeats", "0"], "--repeats must be >= 1"),
         (["--repeats", "2", "--jobs", "0"], "--jobs must be >= 1"),
+        (["--quick", "--repeats", "100000000000000000000"], "--repeats must be <= 100000"),
+        (["--quick", "--repeats", "2", "--jobs", "100000"], "--jobs must be <= 256"),
         (["--repeats", "2", "--strategy", "paper,,uniform"], "empty name"),
     ],
 )

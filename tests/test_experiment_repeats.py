@@ -170,6 +170,13 @@ def test_bad_arguments_are_refused(tmp_path):
         run_repeats(["paper"], [1], tmp_path, jobs=0)
 
 
+def test_more_jobs_than_runs_use_one_worker_per_run(tmp_path):
+    """A huge ``jobs`` is not a slot list of that size (a MemoryError before any run)."""
+    used = []
+    runs = run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=10**12, started=used.append)
+    assert used == [1] and runs["paper"][0]["seed"] == 1
+
+
 def _no_runs(monkeypatch):
     import app.experiment.repeats as repeats
 

@@ -20,6 +20,12 @@ from app.cli import UserError, add_config_option, directory_value, seed_value
 from app.commands._common import config_from_args
 from app.config import STRATEGY_NAMES
 
+#: The most seeds one --repeats runs: far past any study's count, and a count like 1e20
+#: would only end in a MemoryError (a traceback) building the seed list.
+MAX_REPEATS = 100_000
+#: The most --jobs: one process per core is the point; more only adds memory and switching.
+MAX_JOBS = 256
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -167,8 +173,12 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
 
     if args.repeats < 1:
         raise UserError(f"--repeats must be >= 1, got {args.repeats}")
+    if args.repeats > MAX_REPEATS:
+        raise UserError(f"--repeats must be <= {MAX_REPEATS}, got {args.repeats}")
     if args.jobs is not None and args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs is not None and args.jobs > MAX_JOBS:
+        raise UserError(f"--jobs must be <= {MAX_JOBS}, got {args.jobs}")
     strategies = parse_strategies(args.strategy, "paper,thompson")
     seeds = list(range(args.seed, args.seed + args.repeats))
     jobs = args.jobs or os.cpu_count() or 1

@@ -252,7 +252,8 @@ def run_repeats(
     total = len(strategies) * len(seeds)
     if results:
         log.info("repeats: %d of %d runs already in %s", len(results), total, out / "runs")
-    workers = jobs or os.cpu_count() or 1
+    # (never more workers than runs: plan_jobs keeps a slot per worker)
+    workers = min(jobs or os.cpu_count() or 1, total)
     todo = plan_jobs(todo, workers)
     jobs = min(workers, max(1, len(todo)))
     if started is not None:
