@@ -226,3 +226,34 @@ def test_runs_of_another_experiment_are_one_line_and_kept(tmp_path, capsys):
     assert "holds runs of another config or protocol (paper-1.json)" in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert json.loads(path.read_text()) == data
+
+
+def test_sigterm_during_a_repeat_is_handled_like_ctrl_c(tmp_path, capsys, monkeypatch):
+    import os
+    import signal
+    import time
+
+    import app.experiment.repeats as repeats
+
+    class NotHandled(Exception):
+        pass
+
+    def test_handler(signum, frame):  # (what SIGTERM would do without the command's own)
+        raise NotHandled
+
+    def terminated(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(30)
+        pytest.fail("SIGTERM did not end the repeat")
+
+    monkeypatch.setattr(repeats, "run_repeats", terminated)
+    previous = signal.signal(signal.SIGTERM, test_handler)
+    try:
+        argv = ["experiment", "--quick", "--repeats", "2", "--out", str(tmp_path / "o")]
+        assert main([*argv, "--quiet"]) == 130
+        assert signal.getsignal(signal.SIGTERM) is test_handler  # (put back afterwards)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    err = capsys.readouterr().err
+    assert err.startswith("affecta: interrupted: terminated (SIGTERM)") and "resume" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -377,3 +377,44 @@ def test_a_run_file_that_cannot_be_written_leaves_no_part_file(tmp_path, monkeyp
     with pytest.raises(OSError, match="No space left"):
         run_repeats(["paper"], [1], tmp_path, protocol=TINY, jobs=1)
     assert list((tmp_path / "runs").iterdir()) == []
+
+
+def _slow_on_seed_2(job):
+    """A worker job: seed 2's writes its worker's pid to OUT/pid and sleeps."""
+    import os
+    import time
+    from pathlib import Path
+
+    if job[1] == 2:
+        (Path(job[3]) / "pid").write_text(str(os.getpid()))
+        time.sleep(60)
+    return [{"strategy": job[0][0], "seed": job[1]}]
+
+
+def test_an_interrupted_pool_terminates_its_workers_instead_of_waiting(tmp_path):
+    """Ctrl-C (or SIGTERM, which the CLI makes one) must not wait minutes for the runs in
+    progress, nor leave their workers running."""
+    import os
+    import time
+
+    from app.experiment.repeats import _run_in_pool
+
+    def interrupt(summary, done, total):
+        while not (tmp_path / "pid").exists():  # (seed 2's worker is running)
+            time.sleep(0.05)
+        raise KeyboardInterrupt
+
+    todo = [(("s",), seed, {}, str(tmp_path), None) for seed in (1, 2)]
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        _run_in_pool(_slow_on_seed_2, todo, 2, {}, interrupt, 2, tmp_path)
+    assert time.monotonic() - t0 < 30
+    pid = int((tmp_path / "pid").read_text())
+    for _ in range(100):  # (the fork server reaps it)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        pytest.fail(f"worker {pid} still runs")

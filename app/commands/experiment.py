@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import FrameType
 from typing import Any
 
 from app.cli import UserError, add_config_option, directory_value, seed_value
@@ -164,6 +168,30 @@ def _single(args: argparse.Namespace, config: Any, protocol: Any, strategy: str)
     return 0
 
 
+@contextmanager
+def _terminate_as_interrupt(detail: str) -> Iterator[None]:
+    """SIGTERM (``kill``, a scheduler's time limit) handled as Ctrl-C while inside.
+
+    By default SIGTERM ends the process at once, leaving its worker processes running
+    seeds nobody will collect; as KeyboardInterrupt it ends the repeat the way Ctrl-C does:
+    the workers are terminated (:func:`app.experiment.repeats.run_repeats`) and the command
+    exits 130 with one line. (Outside the main thread no handler can be set: left as is.)
+    """
+
+    def interrupt(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt(detail)
+
+    try:
+        previous = signal.signal(signal.SIGTERM, interrupt)
+    except ValueError:  # (not the main thread)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
     from pathlib import Path
 
@@ -194,17 +222,22 @@ def _repeats(args: argparse.Namespace, config: Any, protocol: Any) -> int:
             f"({time.perf_counter() - t0:.0f} s)",
         )
 
+    terminated = (
+        f"terminated (SIGTERM); the finished runs are kept in {out / 'runs'}: run the same "
+        "command again to resume"
+    )
     try:
-        runs = run_repeats(
-            strategies,
-            seeds,
-            out,
-            protocol=protocol,
-            base_config=config,
-            jobs=jobs,
-            progress=progress,
-            started=lambda workers: used.__setitem__(0, workers),
-        )
+        with _terminate_as_interrupt(terminated):
+            runs = run_repeats(
+                strategies,
+                seeds,
+                out,
+                protocol=protocol,
+                base_config=config,
+                jobs=jobs,
+                progress=progress,
+                started=lambda workers: used.__setitem__(0, workers),
+            )
     except (ProtocolError, WorkerDied) as exc:
         raise UserError(str(exc)) from None
     except ValueError as exc:  # (a bad --out, a run file that is a directory)
