@@ -418,3 +418,25 @@ def test_an_interrupted_pool_terminates_its_workers_instead_of_waiting(tmp_path)
         time.sleep(0.05)
     else:
         pytest.fail(f"worker {pid} still runs")
+
+
+def test_run_files_do_not_hold_the_web_token(tmp_path, monkeypatch):
+    """The base config is stored in every run file, which get shared; the pairing token is
+    a secret, and the experiment never starts the web server."""
+    from dataclasses import replace
+
+    from app.config import Config
+
+    base = Config()
+    base = replace(base, web=replace(base.web, token="s3cret42"))
+    run_repeats(["paper"], [1], tmp_path, protocol=TINY, base_config=base, jobs=1)
+    path = run_file(tmp_path, "paper", 1)
+    assert "s3cret42" not in path.read_text()
+    assert json.loads(path.read_text())["base_config"]["web"]["token"] is None
+    # a run file written with the token in it (before it was left out) still resumes
+    data = json.loads(path.read_text())
+    data["base_config"]["web"]["token"] = "s3cret42"
+    path.write_text(json.dumps(data))
+    _no_runs(monkeypatch)
+    again = run_repeats(["paper"], [1], tmp_path, protocol=TINY, base_config=base, jobs=1)
+    assert again["paper"][0]["resumed"] is True

@@ -372,9 +372,28 @@ def _collect(
                 progress(summary, len(results), total)
 
 
+#: Config values that are secrets, as (section, key): not written to run files. The
+#: experiment never starts the web server, so the pairing token cannot change a run.
+SECRETS: tuple[tuple[str, str], ...] = (("web", "token"),)
+
+
 def _config_fingerprint(base: Config | None) -> Any:
-    """The base config as JSON data (what a cached run must have been made from)."""
-    return json.loads(json.dumps(config_to_dict(base if base is not None else Config())))
+    """The base config as JSON data (what a cached run must have been made from), without
+    its secrets (:data:`SECRETS`): every run file holds it, and run files get shared."""
+    data = json.loads(json.dumps(config_to_dict(base if base is not None else Config())))
+    return _without_secrets(data)
+
+
+def _without_secrets(fingerprint: Any) -> Any:
+    """``fingerprint`` with each of :data:`SECRETS` set to None (a run file written before
+    they were left out still compares equal to today's fingerprint)."""
+    if not isinstance(fingerprint, dict):
+        return fingerprint
+    out = dict(fingerprint)
+    for section, key in SECRETS:
+        if isinstance(out.get(section), dict) and key in out[section]:
+            out[section] = {**out[section], key: None}
+    return out
 
 
 def _people_model(protocol: Protocol) -> Any:
@@ -422,7 +441,8 @@ def _read_cached(
         if key not in data:
             log.warning("%s lacks its %s; running it again", path, key)
             return None, False
-        if data[key] != current:
+        stored = _without_secrets(data[key]) if key == "base_config" else data[key]
+        if stored != current:
             log.warning("%s was made with another %s", path, key)
             return None, True
     problem = _unusable(data, strategy, seed)
