@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.config import NotARegularFile, TomlError, parse_toml, read_settings_file
+from app.config import NotASettingsFile, TomlError, parse_toml, read_settings_file
 from app.hardware.antenna import MAX_RATE_HZ
 from app.hardware.interfaces import EXPRESSIONS, MAX_INTENSITY
 
@@ -103,6 +103,10 @@ class BehaviorTable:
     def label(self, intensity: int) -> str:
         """How people see a behaviour named: ``"2 lively"``."""
         return f"{intensity} {self[intensity].name}"
+
+    def labels(self) -> dict[int, str]:
+        """Every behaviour's :meth:`label`, by intensity."""
+        return {b.intensity: self.label(b.intensity) for b in self.behaviors}
 
     def capped_by(self, speed_limit_mm_s: int) -> list[BehaviorSpec]:
         """The moving behaviours that ask for more than ``speed_limit_mm_s`` (``[robot]``):
@@ -193,7 +197,7 @@ def load_behavior_table(path: str | Path | None = None) -> BehaviorTable:
             text = read_settings_file(Path(path)).decode("utf-8-sig")  # (a BOM is no text)
         except FileNotFoundError:
             raise BehaviorTableError(f"{source}: no such file") from None
-        except NotARegularFile as exc:
+        except NotASettingsFile as exc:
             raise BehaviorTableError(f"{source}: {exc}") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise BehaviorTableError(f"{source}: cannot read it ({exc})") from None

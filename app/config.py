@@ -737,7 +737,7 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
         raw = read_settings_file(resolved)
     except FileNotFoundError:
         raise ConfigError(source, "", "no such file") from None
-    except NotARegularFile as exc:
+    except NotASettingsFile as exc:
         raise ConfigError(source, "", str(exc)) from None
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read it ({exc.strerror or exc})") from None
@@ -750,7 +750,7 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
     return config_from_dict(data, source)
 
 
-class NotARegularFile(OSError):
+class NotASettingsFile(OSError):
     """The path names something settings are not read from (a FIFO, a socket, a device
     that never ends); the message says which."""
 
@@ -774,13 +774,13 @@ def read_settings_file(path: Path) -> bytes:
     """
     mode = path.stat().st_mode
     if stat.S_ISFIFO(mode) and not str(path).startswith(_SHELL_PIPES):
-        raise NotARegularFile("a named pipe (FIFO), not a file of settings")
+        raise NotASettingsFile("a named pipe (FIFO), not a file of settings")
     if stat.S_ISSOCK(mode) or stat.S_ISBLK(mode):
-        raise NotARegularFile("not a file of settings (a socket or a block device)")
+        raise NotASettingsFile("not a file of settings (a socket or a block device)")
     with open(path, "rb") as f:  # (a directory raises IsADirectoryError here)
         data = f.read(MAX_SETTINGS_BYTES + 1)
     if len(data) > MAX_SETTINGS_BYTES:
-        raise NotARegularFile(
+        raise NotASettingsFile(
             f"more than {MAX_SETTINGS_BYTES >> 20} MiB: not a file of settings (a device?)"
         )
     return data

@@ -183,7 +183,7 @@ def _simulate_loop(
             f"simulated {simulated / 60:.1f} min of {args.mode} in the {world.room.name} "
             f"({world.room_label}) in {wall:.1f} s ({simulated / max(wall, 1e-9):.0f}x real "
             f"time); state in {state}",
-            format_summary(data, {i: table.label(i) for i in range(len(table))}),
+            format_summary(data, table.labels()),
             f"ticks: {rt.stats.describe()}",
         ]
     )

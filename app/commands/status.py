@@ -93,4 +93,4 @@ def _labels(args: argparse.Namespace) -> dict[int, str]:
         table = configured_behavior_table(config_from_args(args))
     except (BehaviorTableError, UserError):
         return {}
-    return {b: table.label(b) for b in range(len(table))}
+    return table.labels()
