@@ -301,6 +301,11 @@ def _planted_section(model: Mapping[str, Any] | None) -> list[str]:
     return lines
 
 
+def _is_reduced(protocol_fields: Mapping[str, Any]) -> bool:
+    """Whether a run's stated protocol is not the paper's (``--quick``, or a changed count)."""
+    return dict(protocol_fields) != dataclasses.asdict(Protocol())
+
+
 def run_markdown(
     summary: Mapping[str, Any],
     stats: Sequence[RoomStats],
@@ -314,7 +319,7 @@ def run_markdown(
     pv = PAPER["validation"]
     proto = summary["protocol"]
     counts = summary["counts"]["measurements_by_phase"]
-    reduced = proto != dataclasses.asdict(Protocol())
+    reduced = _is_reduced(proto)
     lines = [
         f"# Affecta-Context: the paper's experiment, simulated (seed {summary['seed']}, "
         f"strategy `{summary['strategy']}`" + (", REDUCED protocol: --quick)" if reduced else ")"),
@@ -465,7 +470,7 @@ def repeats_markdown(summary: Mapping[str, Any]) -> str:
     n = len(summary["seeds"])
     # (as the one-run report: a --quick repeat's findings are not the paper's protocol's)
     stated = summary.get("protocol")
-    reduced = stated is not None and stated != dataclasses.asdict(Protocol())
+    reduced = stated is not None and _is_reduced(stated)
     protocol = (
         "**the REDUCED protocol** (`--quick`: a check of the pipeline, not the paper's counts)"
         if reduced
