@@ -11,8 +11,10 @@ Every problem is a :class:`BehaviorTableError` naming the file and the entry, e.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.resources
 import itertools
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -155,6 +157,35 @@ class BehaviorTable:
                 )
         return out
 
+    def digest(self, intensity: int) -> str:
+        """What people are shown as behaviour ``intensity``, as a short hash: its scaled moves,
+        speed, antenna, face, speech and song. The name is not in it (a renamed behaviour
+        is shown the same), nor the file it came from (a copy is the same behaviour)."""
+        spec = self[intensity]
+        shown = {
+            "moves": [[m.kind, m.size] for m in self.scaled_moves(intensity)],
+            "speed_mm_s": spec.speed_mm_s if spec.moves else None,
+            "antenna": [spec.antenna_amplitude, spec.antenna_rate_hz] if spec.gestures else None,
+            "expressions": list(spec.expressions),
+            "frame_s": spec.frame_s,
+            "speech": spec.speech,
+            "song": [list(n) for n in spec.song] if spec.song else None,
+            "min_duration_s": spec.min_duration_s,
+        }
+        text = json.dumps(shown, sort_keys=True, allow_nan=False)
+        return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+    def record(self) -> dict[str, Any]:
+        """The table as a run records it in the store (its source, and each behaviour's name
+        and :meth:`digest`), so a later run can tell whether the votes it goes on from were
+        given for the behaviours it will show (:func:`behaviors_changed`)."""
+        return {
+            "source": self.source,
+            "behaviors": [
+                {"name": b.name, "digest": self.digest(b.intensity)} for b in self.behaviors
+            ],
+        }
+
     def scaled_moves(self, intensity: int) -> tuple[Move, ...]:
         """The pattern's moves at this behaviour's scale (empty when it does not move)."""
         spec = self[intensity]
@@ -164,6 +195,49 @@ class BehaviorTable:
 
 
 DEFAULT_FILE = "behaviors.toml"
+
+
+class BehaviorsChangedError(BehaviorTableError):
+    """The table would show other behaviours than the ones the stored votes were given for."""
+
+
+def behaviors_changed(table: BehaviorTable, previous: Mapping[str, Any] | None) -> list[str]:
+    """Which behaviours ``table`` shows otherwise than the run that recorded ``previous``
+    (:meth:`BehaviorTable.record`) did, one line each; empty when none did or nothing was
+    recorded (a store from before tables were recorded has nothing to compare with)."""
+    before = previous.get("behaviors") if isinstance(previous, Mapping) else None
+    if not isinstance(before, list):
+        return []
+    changed = []
+    for b in table.behaviors:
+        old = before[b.intensity] if b.intensity < len(before) else None
+        old = old if isinstance(old, Mapping) else {}
+        if old.get("digest") != table.digest(b.intensity):
+            was = old.get("name")
+            named = f" (then {was!r})" if isinstance(was, str) and was != b.name else ""
+            changed.append(f"{table.label(b.intensity)}{named}")
+    return changed
+
+
+def check_behaviors_like_before(
+    table: BehaviorTable, previous: Mapping[str, Any] | None, votes: int, *, accept: bool
+) -> list[str]:
+    """Refuse to go on from stored votes with behaviours shown otherwise than when they were
+    given (a vote for 2 would then count for another behaviour): the learned preference would
+    mix both without a trace. ``accept`` goes on anyway (the run records the new table, so
+    the next start compares with it); returns what changed, for the log."""
+    changed = behaviors_changed(table, previous)
+    if not changed or votes == 0:  # (no vote yet: nothing to mix)
+        return []
+    if not accept:
+        source = previous.get("source") if isinstance(previous, Mapping) else None
+        raise BehaviorsChangedError(
+            f"the store's {votes} votes were given for other behaviours than {table.source} "
+            f"shows as {', '.join(changed)}: go back to the table they were given under "
+            f"({source}), or start a new map in another state directory, or pass "
+            "--accept-changed-behaviors to count the new shows' votes with the old"
+        )
+    return changed
 
 
 def configured_behavior_table(config: Config) -> BehaviorTable:

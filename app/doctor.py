@@ -594,9 +594,16 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
     return Check(name, True, detail)
 
 
-def check_behavior_table(config: Config) -> Check:
-    """The behaviour table (``[tree] behaviors_file``, else the built-in one) reads and checks."""
-    from app.behavior_table import BehaviorTableError, configured_behavior_table
+def check_behavior_table(config: Config, cli_state: str | None = None) -> Check:
+    """The behaviour table (``[tree] behaviors_file``, else the built-in one) reads and checks,
+    and shows the behaviours the stored votes were given for (what ``run`` would refuse)."""
+    from app.behavior_table import (
+        BehaviorsChangedError,
+        BehaviorTableError,
+        check_behaviors_like_before,
+        configured_behavior_table,
+    )
+    from app.store import Store, StoreError, resolve_state_dir, store_path
 
     name = "behaviour table"
     try:
@@ -607,6 +614,17 @@ def check_behavior_table(config: Config) -> Check:
         )
     source = config.tree.behaviors_file or "built-in"
     detail = f"{source}: intensities 0..{len(table) - 1}"
+    try:
+        path = store_path(resolve_state_dir(cli_state, config.store.state_dir, create=False))
+        if path.exists() and path.stat().st_size > 0:
+            with Store.open(path, create=False, readonly=True) as store:
+                check_behaviors_like_before(
+                    table, store.latest_behavior_table(), store.totals().votes, accept=False
+                )
+    except BehaviorsChangedError as exc:
+        return Check(name, False, str(exc), "as it says")
+    except (StoreError, OSError):
+        pass  # (the state dir and stored map lines say what is wrong with the store)
     notes = table.notes(config.robot.speed_limit_mm_s, config.tree.perform_limit_s)
     return Check(name, True, "; ".join([detail, *(f"warning: {n}" for n in notes)]))
 
@@ -691,7 +709,7 @@ def run_checks(
         _guarded("voice", lambda: check_voice(config, play=speak)),
         _guarded("state dir", lambda: check_state_dir(config, state)),
         _guarded("stored map", lambda: check_stored_map(config, state)),
-        _guarded("behaviour table", lambda: check_behavior_table(config)),
+        _guarded("behaviour table", lambda: check_behavior_table(config, state)),
         _guarded("trees", lambda: check_trees(config)),
         _guarded("plugins", lambda: check_plugins(config)),
     ]

@@ -51,7 +51,7 @@ import py_trees
 from py_trees.common import Status
 
 from app import systemd
-from app.behavior_table import configured_behavior_table
+from app.behavior_table import check_behaviors_like_before, configured_behavior_table
 from app.clock import Clock, MonotonicClock, VirtualClock
 from app.config import Config, config_to_dict
 from app.events import EventHub
@@ -458,6 +458,7 @@ class Runtime:
         sources: Sequence[Any] = (),
         room: str | None = None,
         participant: str | None = None,
+        accept_changed_behaviors: bool = False,
     ) -> Runtime:
         """Build and open everything for ``mode`` with the store in ``state_dir``.
 
@@ -466,8 +467,11 @@ class Runtime:
         store on the real robot (the simulation takes it from the world). ``sources`` are
         extra vote sources polled each tick (terminal, buttons). ``participant`` labels whoever
         the robot meets in this run, for the store (a study's participant code: on the robot
-        nobody is known otherwise; it wins over a simulated person's own label). On an error
-        everything opened so far is closed again.
+        nobody is known otherwise; it wins over a simulated person's own label).
+        ``accept_changed_behaviors`` goes on from stored votes with a behaviour table that
+        shows other behaviours than they were given for (refused otherwise:
+        :func:`~app.behavior_table.check_behaviors_like_before`). On an error everything
+        opened so far is closed again.
         """
         _refuse_a_second()  # (before anything is opened)
         from app.hardware import build_robot
@@ -535,8 +539,23 @@ class Runtime:
             require_something_measured(plugins, config)  # (the map's are all missing)
             previous = store.latest_measured() if store.has_map() else None
             check_measured_like_before(attributes, previous, state)
-            record = {**config_to_dict(config), "measured": measured_record(attributes, previous)}
             totals = store.totals()
+            changed = check_behaviors_like_before(
+                table, store.latest_behavior_table(), totals.votes, accept=accept_changed_behaviors
+            )
+            if changed:
+                log.warning(
+                    "behaviour table %s shows %s otherwise than the store's %d votes were "
+                    "given for; accepted, their votes now count together",
+                    table.source,
+                    ", ".join(changed),
+                    totals.votes,
+                )
+            record = {
+                **config_to_dict(config),
+                "measured": measured_record(attributes, previous),
+                "behavior_table": table.record(),
+            }
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
             transitions = None
             if config.runtime.transitions:  # (before the run is recorded: a refusal records none)

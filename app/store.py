@@ -894,13 +894,23 @@ class Store:
     def latest_measured(self) -> dict[str, Any] | None:
         """How the latest run that says so measured each attribute (its config's
         ``"measured"`` entry: plugin, unit, bounds per attribute); None if no run says."""
+        return self._latest_run_entry("measured")
+
+    def latest_behavior_table(self) -> dict[str, Any] | None:
+        """The behaviour table the latest run that says so showed (its config's
+        ``"behavior_table"`` entry, :meth:`~app.behavior_table.BehaviorTable.record`); None
+        if no run says (a store from before runs recorded it)."""
+        return self._latest_run_entry("behavior_table")
+
+    def _latest_run_entry(self, key: str) -> dict[str, Any] | None:
+        """The newest run's ``key`` entry of its recorded config that is a table."""
         for (text,) in self._query("SELECT config FROM runs ORDER BY id DESC"):
             try:
-                measured = json.loads(text).get("measured")
+                entry = json.loads(text).get(key)
             except (ValueError, AttributeError):
                 continue
-            if isinstance(measured, dict):
-                return measured
+            if isinstance(entry, dict):
+                return entry
         return None
 
     def map_layout(self) -> tuple[tuple[str, ...], tuple[float, ...]] | None:

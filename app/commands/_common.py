@@ -27,6 +27,17 @@ Layout = tuple[tuple[str, ...], tuple[float, ...]]
 log = logging.getLogger(__name__)
 
 
+def add_accept_changed_behaviors_option(p: argparse.ArgumentParser) -> None:
+    """``--accept-changed-behaviors``, for the commands that go on from a store's votes."""
+    p.add_argument(
+        "--accept-changed-behaviors",
+        action="store_true",
+        help="go on from the stored votes although the behaviour table now shows some "
+        "behaviours otherwise than when they were given (refused without it; their votes "
+        "then count together)",
+    )
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     """The effective config: ``--config``, else ``$AFFECTA_CONFIG``, else the defaults."""
     return load_config(getattr(args, "config", None))

@@ -12,7 +12,12 @@ import argparse
 import sys
 
 from app.cli import UserError, add_config_option, add_state_option, participant_label
-from app.commands._common import StartupSignals, config_from_args, store_failures_said
+from app.commands._common import (
+    StartupSignals,
+    add_accept_changed_behaviors_option,
+    config_from_args,
+    store_failures_said,
+)
 from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
 
@@ -37,6 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="both",
         help="vote sources besides the web page (default: both)",
     )
+    add_accept_changed_behaviors_option(p)
     p.set_defaults(handler=_run)
 
 
@@ -85,6 +91,7 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
             sources=sources,
             room=args.room,
             participant=args.participant,
+            accept_changed_behaviors=args.accept_changed_behaviors,
         )
     except (HardwareError, StoreError, MapMismatchError, BehaviorTableError, TreeError) as exc:
         raise UserError(str(exc)) from None

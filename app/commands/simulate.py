@@ -17,7 +17,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.cli import UserError, add_config_option, add_state_option, positive_number, seed_value
-from app.commands._common import StartupSignals, config_from_args, store_failures_said
+from app.commands._common import (
+    StartupSignals,
+    add_accept_changed_behaviors_option,
+    config_from_args,
+    store_failures_said,
+)
 from app.config import STRATEGY_NAMES, Config, SimConfig, parse_room, setting_problem
 from app.modes import MODES
 from app.store import StoreError, resolve_state_dir
@@ -57,6 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run at most X simulated seconds per wall second (e.g. 1 to watch or vote in the "
         "browser; default: as fast as possible)",
     )
+    add_accept_changed_behaviors_option(p)
     p.set_defaults(handler=_simulate)
 
 
@@ -119,7 +125,13 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
     web_on = args.web if args.web is not None else config.web.enabled is not False
     web = None
     try:
-        rt = Runtime.open(config, args.mode, state_dir=state, world=world)
+        rt = Runtime.open(
+            config,
+            args.mode,
+            state_dir=state,
+            world=world,
+            accept_changed_behaviors=args.accept_changed_behaviors,
+        )
     except (StoreError, MapMismatchError, BehaviorTableError, HardwareError, TreeError) as exc:
         raise UserError(str(exc)) from None
     try:  # (nothing that can be interrupted between the open and this try)
