@@ -507,6 +507,10 @@ class TreeConfig:
     vote_timeout_s: float = field(default=30.0, metadata=_opt(_positive))
     #: A performance that has not finished after this long (seconds) is cut short.
     perform_limit_s: float = field(default=30.0, metadata=_opt(_positive))
+    #: How many times the safety guard may break off a round's shows (each then starts over)
+    #: before the round is given up: recorded with no vote, and the robot explores on. A room
+    #: with no space for a show would otherwise have it started again without end.
+    perform_breaks: int = field(default=3, metadata=_opt(_in_range(1, 100)))
     intro: str = field(
         default="Hello! I will show you two ways I can behave. Please watch both.",
         metadata=_opt(_not_blank),

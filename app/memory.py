@@ -70,6 +70,10 @@ class Memory:
         self._since_snapshot = events_since_snapshot
         self._lock = threading.RLock()
         self._closed = False
+        #: Interactions, and votes among them, this memory recorded (whichever behaviour
+        #: recorded them: Learn, or a performance that gave its round up).
+        self.interactions_recorded = 0
+        self.votes_recorded = 0
 
     @classmethod
     def open(
@@ -231,7 +235,9 @@ class Memory:
                     event_seq=seq,
                     interrupted=interrupted,
                 )
+            self.interactions_recorded += 1
             if winner is not None and loser is not None:
+                self.votes_recorded += 1
                 self._cm.record_vote(node, winner, loser)
                 self._after_event()
             return interaction_id

@@ -430,9 +430,7 @@ class Runtime:
             root, transitions, getattr(self.memory, "run_id", None)
         )
         from behaviors.identify import IdentifyContext
-        from behaviors.learn import Learn
 
-        self._learners = [n for n in root.iterate() if isinstance(n, Learn)]
         self._identifiers = [n for n in root.iterate() if isinstance(n, IdentifyContext)]
         self._face_unsubscribe = None
         from app.web.face import WebFace
@@ -633,8 +631,8 @@ class Runtime:
         r = self._resumed
         return Counts(
             measurements=r.measurements + sum(n.observed for n in self._identifiers),
-            interactions=r.interactions + sum(n.recorded for n in self._learners),
-            votes=r.votes + sum(n.voted for n in self._learners),
+            interactions=r.interactions + self.memory.interactions_recorded,
+            votes=r.votes + self.memory.votes_recorded,
             rounds=int(py_trees.blackboard.Blackboard.get("/affecta/rounds") or 0),
         )
 

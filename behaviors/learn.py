@@ -15,14 +15,44 @@ answered just before the stop is not lost.
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from py_trees.common import Status
 
 from app.votes import Answer
 from app.web.schema import publish_map_changed, publish_vote
-from behaviors.common import ANSWER, NODE, PAIR, PERSON, Step, broken_off, done_steps
+from behaviors.common import (
+    ANSWER,
+    NODE,
+    PAIR,
+    PERSON,
+    Services,
+    Step,
+    broken_off,
+    done_steps,
+)
 
 log = logging.getLogger(__name__)
+
+
+def record_round(bb: Any, s: Services, answer: Answer | None) -> bool:
+    """Record the round's interaction at ``NODE`` of ``PAIR`` with ``answer`` (None: no vote),
+    the person and how many shows were broken off; False (logged) with no node or pair."""
+    node, pair, person = bb.get(NODE), bb.get(PAIR), bb.get(PERSON)
+    if node is None or pair is None:
+        log.error("learn: no node or pair on the blackboard")
+        return False
+    s.memory.record_interaction(
+        tuple(node),
+        tuple(pair),
+        None if answer is None else answer.winner,
+        source="none" if answer is None else answer.source,
+        strategy=s.strategy.name,
+        person=person.get("who") if isinstance(person, dict) else None,
+        room=s.room(),
+        interrupted=broken_off(bb),
+    )
+    return True
 
 
 class Learn(Step):
@@ -30,34 +60,14 @@ class Learn(Step):
 
     def __init__(self, name: str = "Learn") -> None:
         super().__init__(name=name)
-        #: Interactions recorded since setup, and how many of them had a vote.
-        self.recorded = 0
-        self.voted = 0
 
     def on_tick(self) -> Status:
         s = self.s
-        node, pair, answer = self.bb.get(NODE), self.bb.get(PAIR), self.bb.get(ANSWER)
-        person = self.bb.get(PERSON)
-        who = person.get("who") if isinstance(person, dict) else None
-        if node is None or pair is None:
-            log.error("learn: no node or pair on the blackboard")
+        node, answer = self.bb.get(NODE), self.bb.get(ANSWER)
+        if not record_round(self.bb, s, answer):
             return Status.FAILURE
-        winner = None if answer is None else answer.winner
-        source = "none" if answer is None else answer.source
         room = s.room()
-        s.memory.record_interaction(
-            tuple(node),
-            tuple(pair),
-            winner,
-            source=source,
-            strategy=s.strategy.name,
-            person=who,
-            room=room,
-            interrupted=broken_off(self.bb),
-        )
-        self.recorded += 1
         if answer is not None:
-            self.voted += 1
             now = s.clock.now()
             publish_vote(
                 s.hub,
@@ -65,7 +75,7 @@ class Learn(Step):
                 node=node,
                 winner=answer.winner,
                 loser=answer.loser,
-                source=source,
+                source=answer.source,
                 room=room,
             )
             publish_map_changed(s.hub, now, reason="vote")

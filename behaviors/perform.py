@@ -13,7 +13,10 @@ the antenna, the voice and resets the face. A forward move the driver refuses (t
 pressed) ends that move; the guard deals with the bump. Once the guard is done, the behaviour
 is performed again from its beginning (the robot is no longer where the moves started), so the
 person has seen part of it twice: the round counts that under ``INTERRUPTED``, and the store
-records it with the interaction, so an analysis can tell those votes apart.
+records it with the interaction, so an analysis can tell those votes apart. After ``max_breaks``
+break-offs in a round (``[tree] perform_breaks``: a room with no space for the show, a person
+standing in its way) the round is given up rather than shown again without end: the pair's
+interaction is recorded with no vote and the count, and the robot explores on.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from behaviors.common import (
     broken_off,
     reset_round,
 )
+from behaviors.learn import record_round
 
 log = logging.getLogger(__name__)
 
@@ -168,14 +172,19 @@ class PerformBehaviour(Step):
 
     WRITES = ROUND_KEYS
 
-    def __init__(self, which: str, limit_s: float = 30.0, name: str | None = None) -> None:
+    def __init__(
+        self, which: str, limit_s: float = 30.0, name: str | None = None, max_breaks: int = 3
+    ) -> None:
         if which not in ("first", "second", "best"):
             raise ValueError(f"which must be 'first', 'second' or 'best', got {which!r}")
         if limit_s <= 0:
             raise ValueError(f"limit_s must be > 0, got {limit_s}")
+        if max_breaks < 1:
+            raise ValueError(f"max_breaks must be >= 1, got {max_breaks}")
         super().__init__(name=name or f"Perform {which}")
         self.which = which
         self.limit_s = limit_s
+        self.max_breaks = max_breaks
         self._performance: Performance | None = None
         self._intensity: int | None = None
         self._since = 0.0
@@ -196,7 +205,7 @@ class PerformBehaviour(Step):
         s = self.s
         self._intensity = self._choose(s)
         self._performance = None
-        if self._intensity is None:
+        if self._intensity is None or broken_off(self.bb) >= self.max_breaks:
             return
         self._since = s.clock.now()
         self._performance = Performance(s.table, self._intensity, s.robot, s.clock)
@@ -206,6 +215,8 @@ class PerformBehaviour(Step):
         log.info("perform %s: behaviour %s", self.which, s.table.label(self._intensity))
 
     def on_tick(self) -> Status:
+        if self._intensity is not None and (breaks := broken_off(self.bb)) >= self.max_breaks:
+            return self._give_up(breaks)
         if self._performance is None:
             # forget the round, so the next pass measures anew: a failed step that stayed
             # "done" before it would be failed again on every tick, never measuring again
@@ -226,6 +237,21 @@ class PerformBehaviour(Step):
         performed.append(self._intensity)
         self.bb.set(PERFORMED, performed, overwrite=True)
         return Status.SUCCESS
+
+    def _give_up(self, breaks: int) -> Status:
+        """The show was broken off ``max_breaks`` times this round: record the pair shown
+        (when this round has one) with no vote, forget the round and fail, so the robot
+        explores on instead of starting the show again without end."""
+        log.warning(
+            "perform %s: broken off %d times this round; giving the round up (no vote) and "
+            "exploring on",
+            self.which,
+            breaks,
+        )
+        if self.which != "best":
+            record_round(self.bb, self.s, None)
+        reset_round(self.bb)
+        return Status.FAILURE
 
     def on_stop(self, new_status: Status) -> None:
         if self._performance is not None:

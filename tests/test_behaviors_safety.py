@@ -499,3 +499,43 @@ def test_a_cliff_met_by_the_guards_own_back_off_ends_it_rather_than_starting_ano
         assert guard.handled.get("cliff", 0) >= 1
     finally:
         rt.close()
+
+
+def test_a_show_broken_off_at_every_start_gives_the_round_up_instead_of_for_ever(tmp_path):
+    """A show that meets an obstacle each time it starts (a person standing in its way, a
+    room too small for it) was started again without end: the round is now given up after
+    ``[tree] perform_breaks`` break-offs, recorded with no vote, and the robot explores on."""
+    from app.config import TreeConfig
+
+    breaks = 2
+    assert breaks != TreeConfig().perform_breaks  # (the setting is read, not the default)
+    config = quick_config(0, tree={"perform_breaks": breaks})
+    rt = open_runtime(tmp_path, "train", config=config, room="6x5")
+
+    def performing_forward(r):
+        left, right = r.robot.base.commanded
+        tip = r.root.tip()
+        return tip is not None and tip.name in PERFORMING and left > 0 and right > 0
+
+    try:
+        walls = 0
+        while rt.counts.interactions == 0 and walls < 3 * breaks:
+            assert rt.run(until=performing_forward, seconds=900) == "until"
+            _drive_into_wall(rt)
+            walls += 1
+            rt.run(until=lambda r: statuses(r)["Safety guard"] == "RUNNING", seconds=20)
+            rt.run(
+                until=lambda r: statuses(r)["Safety guard"] == "FAILURE" or r.counts.interactions,
+                seconds=60,
+            )
+            rt.run(until=lambda r: r.counts.interactions > 0 or performing_forward(r), seconds=60)
+        (interaction,) = rt.memory.store.interactions()
+        assert walls == breaks  # (the show is not started a third time)
+        assert interaction.winner is None and interaction.source == "none"
+        assert interaction.interrupted == breaks
+        assert rt.counts.votes == 0
+        # the robot explores on: a new round measures again
+        measured = rt.counts.measurements
+        rt.run(until=lambda r: r.counts.measurements > measured, seconds=300)
+    finally:
+        rt.close()

@@ -61,8 +61,8 @@ def create_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
             memory=True,
             children=[
                 Speak(t.intro, name="Say intro"),
-                PerformBehaviour("first", limit_s=t.perform_limit_s),
-                PerformBehaviour("second", limit_s=t.perform_limit_s),
+                PerformBehaviour("first", limit_s=t.perform_limit_s, max_breaks=t.perform_breaks),
+                PerformBehaviour("second", limit_s=t.perform_limit_s, max_breaks=t.perform_breaks),
                 AskForVote(t.question, timeout_s=t.vote_timeout_s),
             ],
         )
@@ -80,7 +80,7 @@ def create_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
             MeasureContext(t.validate_samples),
             IdentifyContext(learn=False),
             wait,
-            PerformBehaviour("best", limit_s=t.perform_limit_s),
+            PerformBehaviour("best", limit_s=t.perform_limit_s, max_breaks=t.perform_breaks),
         ]
     task = py_trees.composites.Sequence(
         name=f"{mode.capitalize()} round", memory=True, children=[*children, FinishRound()]
