@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -380,12 +381,17 @@ def test_a_run_file_that_cannot_be_written_leaves_no_part_file(tmp_path, monkeyp
 
 
 def _slow_on_seed_2(job):
-    """A worker job: seed 2's writes its worker's pid to OUT/pid and sleeps."""
+    """A worker job: seed 2's makes a temporary store as a run does, writes where to
+    OUT/store and its worker's pid to OUT/pid, and sleeps."""
     import os
+    import tempfile
     import time
     from pathlib import Path
 
     if job[1] == 2:
+        store = Path(tempfile.mkdtemp(prefix="affecta-2-")) / "state"
+        store.mkdir()
+        (Path(job[3]) / "store").write_text(str(store))
         (Path(job[3]) / "pid").write_text(str(os.getpid()))
         time.sleep(60)
     return [{"strategy": job[0][0], "seed": job[1]}]
@@ -418,6 +424,9 @@ def test_an_interrupted_pool_terminates_its_workers_instead_of_waiting(tmp_path)
         time.sleep(0.05)
     else:
         pytest.fail(f"worker {pid} still runs")
+    # the terminated worker could not remove its temporary store; the repeat did
+    store = Path((tmp_path / "store").read_text())
+    assert not store.exists() and not store.parent.exists()
 
 
 def test_run_files_do_not_hold_the_web_token(tmp_path, monkeypatch):

@@ -22,6 +22,7 @@ import logging
 import math
 import multiprocessing
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -284,9 +285,13 @@ def _worker_context() -> Any:
     return context
 
 
-def _one_thread_per_worker() -> None:
-    """A worker per core already fills the machine: OpenCV's own threads (the face search
-    uses every core by default) would only fight the other workers for them."""
+def _start_worker(scratch: str) -> None:
+    """Each worker's set-up: its temporary stores go under ``scratch``, which the caller
+    removes however the workers end (a terminated or killed worker cannot clean up after
+    itself, and left a store per seed in the system's temporary directory); and one OpenCV
+    thread: a worker per core already fills the machine, and OpenCV's own threads (the face
+    search uses every core by default) would only fight the other workers for them."""
+    tempfile.tempdir = scratch
     try:
         import cv2
 
@@ -313,10 +318,28 @@ def _run_in_pool(
     resumes). On any other way out (Ctrl-C, SIGTERM, a failing run) the workers are
     terminated, not waited for: a run can take minutes.
     """
+    scratch = tempfile.mkdtemp(prefix="affecta-repeat-")
+    try:
+        _run_in_pool_with(work, todo, workers, results, progress, total, out, scratch)
+    finally:  # (the workers are gone by now: _stop joined them, or shutdown waited)
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _run_in_pool_with(
+    work: Callable[[Job], list[dict[str, Any]]],
+    todo: list[Job],
+    workers: int,
+    results: dict[tuple[str, int], dict[str, Any]],
+    progress: Callable[[dict[str, Any], int, int], None] | None,
+    total: int,
+    out: Path,
+    scratch: str,
+) -> None:
     pool = ProcessPoolExecutor(
         workers,
         mp_context=_worker_context(),
-        initializer=_one_thread_per_worker,
+        initializer=_start_worker,
+        initargs=(scratch,),
         max_tasks_per_child=10,  # (the simulation's caches do not grow without bound)
     )
     pending: dict[Future[list[dict[str, Any]]], Job] = {}
@@ -349,7 +372,12 @@ def _run_in_pool(
 
 def _stop(pool: ProcessPoolExecutor) -> None:
     """Drop the jobs not started and end the workers now (``shutdown`` alone would wait for
-    the running ones)."""
+    the running ones). Python 3.14's ``terminate_workers`` does that; before it, the
+    executor's workers are only in its ``_processes``."""
+    terminate = getattr(pool, "terminate_workers", None)
+    if callable(terminate):
+        terminate()
+        return
     processes = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
