@@ -797,16 +797,27 @@ class Store:
     def add_snapshot(self, cm: ContextMap, *, wall: float | None = None) -> int:
         """Store ``cm`` as the state after the newest logged event (its own transaction).
 
-        The caller guarantees ``cm`` is the map with every logged event applied.
+        The caller guarantees ``cm`` is the map with every logged event applied. The
+        snapshots between the initial one and this are dropped in the same transaction: the
+        initial one and the event log rebuild any of them, and nothing else reads them (a
+        start reads the newest), while one per restart and per ``snapshot_every`` events
+        made them most of a long-lived robot's store.
         """
         blob = encode_map(cm)
         attributes = json.dumps(list(cm.attributes))
         with self.transaction():
             seq = self._last_seq()
-            return self._insert(
+            rowid = self._insert(
                 "INSERT INTO snapshots(event_seq, wall, attributes, blob) VALUES (?, ?, ?, ?)",
                 (seq, time.time() if wall is None else wall, attributes, blob),
             )
+            with self._errors("cannot write"):
+                self._conn.execute(
+                    "DELETE FROM snapshots WHERE id != ? AND id != (SELECT id FROM snapshots "
+                    "ORDER BY event_seq ASC, id ASC LIMIT 1)",
+                    (rowid,),
+                )
+            return rowid
 
     # ---- the map ---------------------------------------------------------------------------
 

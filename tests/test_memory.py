@@ -75,8 +75,9 @@ def test_rebuild_equals_live_map_after_hundreds_of_updates_and_votes(tmp_path):
         assert totals.measurements == 300 and totals.learned_measurements == 225
         assert totals.interactions == 300 and totals.votes == 240
         assert totals.events == 225 + 240
-        # the initial snapshot plus one every 37 events
-        assert totals.snapshots == 1 + (225 + 240) // 37
+        # a snapshot every 37 events, of which the store keeps the initial and the newest
+        assert totals.snapshots == 2
+        assert store.events_since_snapshot() == (225 + 240) % 37
         assert memory.map != factory()()
 
 
@@ -341,3 +342,20 @@ def test_weight_differences_name_each_attribute_once_with_the_line_that_fits_the
         "humidity has weight 0.333333 in the stored map, 0.25 configured "
         "(set [attributes.humidity] weight = 0.3333333333333333 to go on with this map)",
     ]
+
+
+def test_a_long_lived_store_keeps_two_snapshots_and_loses_no_map(tmp_path):
+    """A snapshot a restart and per ``snapshot_every`` events made snapshots most of a
+    long-lived robot's store; only the initial one (the replay's start) and the newest (a
+    start's) are read, so the rest are dropped, and both maps are still the live one."""
+    path = tmp_path / DB_NAME
+    for restart in range(6):
+        with open_memory(path, snapshot_every=10) as memory:
+            random_session(memory, 30, seed=restart)
+            live = memory.map.copy()
+    with Store.open(path, create=False, readonly=True) as store:
+        assert store.totals().snapshots == 2
+        assert store.totals().runs == 6
+        assert store.rebuild_map() == live == store.latest_map()
+    with open_memory(path) as memory:
+        assert memory.map == live
