@@ -11,9 +11,10 @@ tree aware of it and recovers:
   let go, rather than backed off from again and again;
 * **cliff / wheel drop**: stop and hold until the sensors are clear (the driver refuses every
   motion meanwhile), then back off and turn away as for a bump; one that came and went
-  between two ticks (the driver stopped the wheels for it) is backed off from all the same,
-  unless the guard's own back-off or turn met it: that move then ends, and no new back-off
-  starts (it would drive at what is behind);
+  between two ticks (the driver stopped the wheels for it) is backed off from all the same.
+  One that the guard's own back-off or turn met, whether it passed before the tick or was
+  held until it cleared, ends that move (a reverse goes on to the turn, a turn to the task),
+  and no new back-off starts: it would drive at what is behind;
 * **stale sensors / link down**: stop and hold until frames flow again; no motion.
 
 A back-off once owed is owed until the turn away is done: a short stall or a dropped link
@@ -63,6 +64,9 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
         self._reason = ""
         # the bump, cliff or wheel drop whose back-off and turn are still to be done
         self._owed: str | None = None
+        # the guard's own move ("reverse" or "turn") a held cliff or wheel drop met: it ends
+        # once the hazard clears, instead of a new back-off towards the hazard
+        self._met_in: str | None = None
         self._until = 0.0
         self._turn_from = 0.0
         self._turn_by = 0.0
@@ -127,8 +131,13 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             return self._recover(base, now)
         if self._phase == "hold":
             # the hazard cleared: after a bump, cliff or wheel drop back off first, even when
-            # the hold that just ended was a stall in the middle of that recovery
-            if self._owed is not None:
+            # the hold that just ended was a stall in the middle of that recovery; but a
+            # cliff or drop the guard's own move met ends that move (as above)
+            if self._owed is not None and self._met_in is not None:
+                log.info("safety: %s cleared; ending the %s it met", self._reason, self._met_in)
+                self._phase, self._met_in = self._met_in, None
+                self._until = now
+            elif self._owed is not None:
                 self._begin_reverse(now)
             else:
                 self._clear(now)
@@ -229,10 +238,17 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
             log.info("safety: %s (%s): stopping the task to recover", reason, detail or phase)
         elif reason != self._reason:
             log.info("safety: %s while recovering from %s", reason, self._reason)
-        if self._phase == "clear" or reason != self._reason:
+        # a cliff or drop the guard's own move ran into (each one counts, like a new hazard)
+        met = phase == "hold" and reason in ("cliff", "wheel-drop")
+        met = met and self._phase in ("reverse", "turn")
+        if self._phase == "clear" or reason != self._reason or met:
             self.handled[reason] = self.handled.get(reason, 0) + 1
         if reason in ("bump", "cliff", "wheel-drop"):
             self._owed = reason
+        if met:
+            self._met_in = self._phase
+        elif phase != "hold":
+            self._met_in = None
         self._phase = phase
         self._reason = reason
         self._publish(reason, detail or phase)
@@ -250,6 +266,7 @@ class SafetyGuard(py_trees.behaviour.Behaviour):
         self._phase = "clear"
         self._reason = ""
         self._owed = None
+        self._met_in = None
 
     def _publish(self, event: str, detail: str) -> None:
         assert self.services is not None

@@ -501,6 +501,40 @@ def test_a_cliff_met_by_the_guards_own_back_off_ends_it_rather_than_starting_ano
         rt.close()
 
 
+@pytest.mark.parametrize("met_in", ["reverse", "turn"])
+def test_a_cliff_held_while_the_guard_backs_off_or_turns_ends_that_move(tmp_path, met_in):
+    """As above, with a cliff that is still there at the tick, so the guard holds until it
+    clears: it then went back to backing off, from the start, towards the edge (288 mm for
+    six such cliffs against a 96 mm back-off). The move the cliff met ends instead."""
+    rt = _stream_runtime(tmp_path)
+    try:
+        _forward(rt, PERFORMING)
+        _drive_into_wall(rt)
+        guard = _guard(rt)
+        assert rt.run(until=lambda r: guard.phase == met_in, seconds=10) == "until"
+        start = rt.robot.base.distance_mm
+        sim = rt.robot.sim.roomba
+        cliffs = 0
+        while guard.phase == met_in and cliffs < 6:
+            rt.step()
+            sim.set_cliff("right")
+            assert rt.run(until=lambda r: guard.phase == "hold", max_ticks=5) == "until"
+            for _ in range(3):  # (the cliff stays 0.3 s)
+                rt.step()
+            sim.set_cliff("right", False)
+            assert rt.run(until=lambda r: guard.phase != "hold", max_ticks=5) == "until"
+            cliffs += 1
+        after = "turn" if met_in == "reverse" else "clear"
+        assert cliffs == 1 and guard.phase == after, (cliffs, guard.phase)
+        rt.run(until=lambda r: guard.phase == "clear", seconds=20)
+        backed = start - rt.robot.base.distance_mm
+        safety = rt.config.tree.safety
+        assert backed <= safety.reverse_s * safety.reverse_mm_s * 1.1
+        assert guard.handled.get("cliff") == cliffs
+    finally:
+        rt.close()
+
+
 def test_a_show_broken_off_at_every_start_gives_the_round_up_instead_of_for_ever(tmp_path):
     """A show that meets an obstacle each time it starts (a person standing in its way, a
     room too small for it) was started again without end: the round is now given up after
