@@ -58,6 +58,7 @@ from app.events import EventHub
 from app.learning import make_strategy
 from app.votes import VoteBox
 from app.web.schema import publish_face, publish_link, publish_tree
+from behaviors.common import ROUNDS
 
 log = logging.getLogger(__name__)
 
@@ -633,7 +634,7 @@ class Runtime:
             measurements=r.measurements + sum(n.observed for n in self._identifiers),
             interactions=r.interactions + self.memory.interactions_recorded,
             votes=r.votes + self.memory.votes_recorded,
-            rounds=int(py_trees.blackboard.Blackboard.get("/affecta/rounds") or 0),
+            rounds=int(py_trees.blackboard.Blackboard.get(ROUNDS) or 0),
         )
 
     @property

@@ -29,6 +29,7 @@ from py_trees.common import Status
 
 from app.behavior_table import BehaviorSpec, BehaviorTable, Move
 from app.clock import Clock
+from app.hardware.oi import WHEEL_BASE_MM  # (a turn in place at v turns at 2v/WHEEL_BASE)
 from app.hardware.roomba import MotionRefused
 from app.web.schema import publish_speech
 from behaviors.common import (
@@ -48,8 +49,6 @@ log = logging.getLogger(__name__)
 
 #: Song slot on the base used for behaviour songs.
 SONG_SLOT = 3
-#: Wheel base (mm): a turn in place at wheel speed v turns at 2v/WHEEL_BASE rad/s.
-WHEEL_BASE_MM = 235.0
 
 
 def move_time_limit(move: Move, speed_mm_s: int) -> float:

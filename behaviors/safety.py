@@ -36,6 +36,7 @@ from typing import Any
 import py_trees
 from py_trees.common import Status
 
+from app.hardware.oi import WHEEL_BASE_MM  # (turns a wheel speed into a turning rate)
 from app.hardware.roomba import MotionRefused, RoombaEvent
 from app.web.schema import publish_safety
 from behaviors.common import BUMPS_HANDLED, Services, attach, services_from
@@ -47,8 +48,6 @@ HAZARD_EVENTS = ("bump-stop", "cliff-stop", "wheel-drop-stop", "stale-stop", "li
 #: The driver's stops for a hazard the guard backs off from even when it has cleared by the
 #: tick (a bump is handled by :meth:`SafetyGuard._bump`, which knows whose business it was).
 _STOP_REASONS = {"cliff-stop": "cliff", "wheel-drop-stop": "wheel-drop"}
-#: Wheel base of a Create 2 (mm): turns its wheel speed into a turning rate.
-WHEEL_BASE_MM = 235.0
 
 
 class SafetyGuard(py_trees.behaviour.Behaviour):
