@@ -5,6 +5,10 @@ and runs the Haar detector, which costs milliseconds: looking every tick would c
 all the rest of the tick). A face nearer than ``max_distance_m`` is a participant (the paper's
 people sat 1-2 m away). After ``timeout_s`` with nobody, the step fails and the round is
 forgotten, so the task starts again with a new measurement: the robot explores more.
+
+Only a look taken after the wait began counts. The detector may answer with an older one (on
+the robot its looks run in a thread, and ``update`` returns the last finished while the new
+one runs): that face sat there before this round, and may have left since.
 """
 
 from __future__ import annotations
@@ -60,6 +64,12 @@ class WaitForPerson(Step):
         self._next_look = now + self.look_interval_s
         self.looks += 1
         detection = s.robot.person.update(s.robot.camera.read())
+        if detection.time < self._since:
+            # a look from before this wait: on the robot the detector looks in its own thread
+            # and answers with the last look it finished, which on a round's first look is
+            # the one that ended the previous round's wait, maybe minutes ago. Whoever it saw
+            # may have gone; only a look taken since the wait began says who is there now
+            return Status.RUNNING
         face = detection.nearest
         if face is None or face.distance_m > self.max_distance_m:
             return Status.RUNNING

@@ -223,7 +223,14 @@ class HaarPersonDetector:
         return Detection(time=when, faces=tuple(faces))
 
     def update(self, frame: Frame | None) -> Detection:
-        """Start a look at ``frame`` when one is due; return the latest finished result."""
+        """Start a look at ``frame`` when one is due; return the latest finished result.
+
+        That result may be older than this call, by as long as nobody asked: with
+        ``threaded=True`` the look just started is not finished yet, and between looks the
+        cache answers. Its ``time`` (when its frame was taken) says; a caller that needs
+        someone there now ignores results from before it began to wait (as
+        :class:`behaviors.person.WaitForPerson` does).
+        """
         now = self._clock.now()
         if frame is None or now - self._last_start < self.min_interval_s:
             return self._last
