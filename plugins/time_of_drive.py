@@ -9,7 +9,9 @@ backs off and turns away by a random angle. (Ending against the
 wall left whatever came next, a performance above all, to drive its first move into it: the
 safety guard broke off the show, and the person watched it again from the start.) A run
 that meets nothing within the time limit counts as the limit: a room too big to cross is a
-very big room, not a failed measurement. A run during which the sensors go quiet (the driver
+very big room, not a failed measurement. A run is timed from the tick its first forward
+command is accepted to the tick that sees what it met, so it reads the time the robot drove,
+late by less than a tick, whatever the tick. A run during which the sensors go quiet (the driver
 then stops the wheels) is not timed, since the clock ran on while the robot stood; the robot
 turns a random way, as for a sample's first run, and drives a new one (going on along the same
 heading would time only the rest of the way). A run that cannot start (the driver refuses to move
@@ -90,7 +92,8 @@ class TimeOfDrive:
         self._phase = "idle"
         self.times: list[float] = []
         self._attempts = 0
-        self._drove = False
+        # when this run's first forward command was accepted (None: none yet)
+        self._drive_from: float | None = None
         # when the driver last stopped the wheels for a bump during this run (None: not yet)
         self._bump_stop_at: float | None = None
         self._unsubscribe: Any = None
@@ -179,8 +182,9 @@ class TimeOfDrive:
                 f"only {len(self.times)} of {self.runs} runs in {self.max_attempts} attempts"
             )
         self._phase = "drive"
-        self._drive_from = now
-        self._drove = False  # no forward command sent yet in this run
+        # the clock starts when the first forward command goes out (see _drive), not here:
+        # this tick sends none, so timing from it read one tick more than the robot drove
+        self._drive_from = None
         self._bump_stop_at = None
 
     def _obstacle(self) -> str | None:
@@ -195,17 +199,22 @@ class TimeOfDrive:
         return None
 
     def _drive(self, now: float) -> None:
-        elapsed = now - self._drive_from
+        started = self._drive_from
+        elapsed = 0.0 if started is None else now - started
         why = self._obstacle()
         stopped_at = self._bump_stop_at
+        drove = started is not None
         if why is None and stopped_at is not None:
             why = "bump"  # (the bumper was let go again before this tick)
-            elapsed = max(0.0, min(elapsed, stopped_at - self._drive_from))
+            if started is not None:
+                # a stop from before the first forward command met the wall, not this drive
+                drove = stopped_at >= started
+                elapsed = max(0.0, min(elapsed, stopped_at - started))
         if why is not None or elapsed >= self.time_limit_s:
             self._base.stop()
             if why is None:
                 elapsed = self.time_limit_s
-            if why is not None and not self._drove:
+            if why is not None and not drove:
                 # met before a wheel turned (the turn ended facing something close): no
                 # drive to time, so no run; it was counted as one tick's drive before
                 log.debug("time_of_drive: blocked at the start of a run (%s); backing off", why)
@@ -217,7 +226,7 @@ class TimeOfDrive:
         refused = self._command(lambda: self._base.drive_straight(self.speed_mm_s))
         if refused == "bump":
             self._begin_reverse(now)  # refused: still against something; back off and retry
-        elif refused == "stale" and self._drove:
+        elif refused == "stale" and started is not None:
             # the sensors went quiet mid-run and the driver stopped the wheels: the clock ran
             # on while the robot stood (or, with the link down, drove on unseen), so this run
             # is not timed. Nor is the rest of its way: a run from here on the same heading
@@ -225,10 +234,11 @@ class TimeOfDrive:
             # random turn, as a sample's first run has, then a new run
             log.info("time_of_drive: the sensors went quiet during a run; it is not timed")
             self._begin_turn(self._rng.uniform(-180.0, 180.0))
-        elif refused == "stale":
-            self._drive_from = now  # not moving yet: waiting for the sensors is not driving
-        elif refused is None:
-            self._drove = True
+        elif refused is None and started is None:
+            # the first forward command is accepted: the wheels turn from now. Whatever
+            # came before (the turn's last tick, refusals while the sensors were stale) is
+            # not driving, and the reading must not depend on how long a tick is
+            self._drive_from = now
 
     def _begin_reverse(self, now: float) -> None:
         self._phase = "reverse"

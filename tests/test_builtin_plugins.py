@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 import statistics
 
 import numpy as np
@@ -11,9 +12,10 @@ import pytest
 
 from app.behavior_table import load_behavior_table
 from app.hardware.camera import PersonView
+from app.hardware.sim_roomba import Pose, SimRoomba
 from app.plugins import BUILTIN_SOURCE, load_plugins
 from app.sampling import from_circle
-from app.sim.room import Room
+from app.sim.room import Room, room_from_label
 from app.testing import measure, run_sampler, simulated_robot
 from plugins.audio_level import AudioLevel, power_mean_dbfs
 from plugins.room_colour import RoomColour, dominant_hue, hue_histogram
@@ -97,7 +99,9 @@ def test_a_run_that_meets_something_before_a_wheel_turns_is_retried_not_timed():
             runs.extend(sampler.times)
     assert len(runs) == 2 * 4 * 8 * 3
     # a timed run drove for at least one tick: sent forward on one, met something on the next
-    assert min(runs) >= 2 * tick_s - 1e-9, sorted(runs)[:5]
+    # (timed from the tick the forward command went out, so one tick reads tick_s; a blocked
+    # start sends none and is not timed at all)
+    assert min(runs) >= tick_s - 1e-9, sorted(runs)[:5]
 
 
 def test_a_run_during_which_the_sensors_go_quiet_is_not_timed():
@@ -133,8 +137,42 @@ def test_a_run_during_which_the_sensors_go_quiet_is_not_timed():
     # only the rest of the way to the wall
     assert turned_before_the_next
     for attempt, seconds in zip(timed, sampler.times, strict=True):
-        # a whole run: sent forward on one tick, met the wall after its forward ticks
-        assert seconds == pytest.approx((forward[attempt] + 1) * tick_s), (attempt, forward)
+        # a whole run, timed from the tick its first forward command went out to the one it
+        # met the wall: its forward ticks, no more (it once counted the tick before as well)
+        assert seconds == pytest.approx(forward[attempt] * tick_s), (attempt, forward)
+
+
+class _Midway(random.Random):
+    """Every random angle the middle of its range: the turn before the first run (-180..180)
+    is none, so the robot drives the way it was put down."""
+
+    def uniform(self, a: float, b: float) -> float:
+        return (a + b) / 2
+
+
+def test_a_run_reads_the_time_the_robot_drove_whatever_the_tick():
+    """The robot put down facing a wall 1.5 m away drives for a time known beforehand: the
+    gap to the bumper's reach over the speed. Read with the app's tick and a longer one, both
+    readings are that time within one tick, so they agree. (The clock once started on the
+    tick before the first forward command: every run read a tick long, so the reading
+    depended on [runtime] tick_s.)"""
+    room = room_from_label("6x5")
+    gap_m = 1.5
+    readings = {}
+    for tick_s in (0.1, 0.25):
+        # the light bumper ignored: where it fires depends on the wall, the bumper is geometry
+        sampler = TimeOfDrive(runs=1, close_signal=4096)
+        sampler._rng = _Midway()
+        with simulated_robot(room, seed=0) as robot:
+            robot.sim.roomba.place(Pose(gap_m, room.depth / 2, math.pi))  # facing x = 0
+            measure([sampler], robot=robot, tick_s=tick_s)
+        (readings[tick_s],) = sampler.times
+    reach_m = SimRoomba.RADIUS_M + SimRoomba.BUMP_CONTACT_M
+    expected = (gap_m - reach_m) / (sampler.speed_mm_s / 1000.0)
+    for tick_s, reading in readings.items():
+        # met at the first tick at or after the touch: never early, less than a tick late
+        assert -1e-9 <= reading - expected < tick_s, (tick_s, reading, expected)
+    assert abs(readings[0.1] - readings[0.25]) < 0.25, readings
 
 
 def test_a_sample_leaves_the_robot_with_room_ahead_for_a_performance():
