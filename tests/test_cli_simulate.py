@@ -93,3 +93,49 @@ def test_a_mistyped_option_shows_the_commands_own_usage(capsys):
     err = capsys.readouterr().err
     assert err.startswith("usage: affecta simulate ")
     assert err.strip().endswith("affecta: error: unrecognized arguments: --minuts 5")
+
+
+def test_a_vote_taken_just_before_a_stop_is_in_the_printed_summary(tmp_path, capsys, monkeypatch):
+    """A web vote accepted just before Ctrl-C is recorded as the runtime closes (the tree's
+    shutdown); the summary, read before that, printed one vote fewer than the store held."""
+    import os
+    import re
+    import signal
+
+    from app.runtime import Runtime
+    from app.store import Store, store_path
+
+    real_run = Runtime.run
+
+    def vote_then_stop(self, **kwargs):
+        def asking(r):
+            tip = r.root.tip()
+            return tip is not None and tip.name == "Ask which fitted"
+
+        assert real_run(self, until=asking, seconds=900, handle_signals=False) == "until"
+        question = self.votebox.current
+
+        voted = []
+
+        def stop(r):  # a web vote, then systemctl stop, between two ticks
+            if not voted:
+                voted.append(r.votebox.submit(question.id, "first", source="web", now=r.now))
+                os.kill(os.getpid(), signal.SIGTERM)
+            return False
+
+        return real_run(self, until=stop, **kwargs)
+
+    monkeypatch.setattr(Runtime, "run", vote_then_stop)
+    config = tmp_path / "affecta.toml"
+    config.write_text("[sim]\nno_answer = 1.0\n")  # (only the web vote answers)
+    state = tmp_path / "state"
+    code = main(["simulate", "--config", str(config), "--state", str(state), "--seed", "2",
+                 "--people", "1", "--room", "2x3", "--no-web", "--quiet"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert code == 130
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        votes = store.totals().votes
+    assert votes == 1
+    (this_run,) = re.findall(r"this run: .*?(\d+) votes", out)
+    (stored,) = re.findall(r"store: .*?(\d+) votes", out)
+    assert int(this_run) == int(stored) == votes

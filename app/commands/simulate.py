@@ -141,7 +141,7 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
             from app.commands._web import start_web
 
             web = start_web(config, rt, state, fallback_port=True)
-        reason, report = _simulate_loop(args, config, rt, world, state)
+        reason, ran = _simulate_loop(args, config, rt, world, state)
     finally:
         signals.stopping()
         if web is not None:
@@ -149,17 +149,16 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
         rt.close()
     if reason == "stopped":
         print("affecta: interrupted; the store is closed and resumes next time", file=sys.stderr)
-    print(report)
+    print(_report(ran, rt, world, state))
     return 130 if reason == "stopped" else 0
 
 
 def _simulate_loop(
     args: argparse.Namespace, config: Config, rt: Runtime, world: SimWorld, state: Path
-) -> tuple[str, str]:
-    """Run the loop of ``affecta simulate`` on an opened runtime: why it stopped, and the
-    summary to print once the runtime is closed."""
-    from app.run_summary import format_summary, summarise
-
+) -> tuple[str, tuple[str, float, float]]:
+    """Run the loop of ``affecta simulate`` on an opened runtime: why it stopped, and what
+    :func:`_report` says once the runtime is closed (the mode, the wall and simulated
+    seconds)."""
     seconds = config.sim.minutes * 60
     quiet = args.quiet
     start_wall = time.perf_counter()
@@ -181,22 +180,30 @@ def _simulate_loop(
     world.add_people(config.sim.people)
     with store_failures_said(state):
         reason = rt.run(seconds=seconds, progress=progress, progress_every_s=60.0, pace=args.pace)
-    wall = time.perf_counter() - start_wall
-    simulated = rt.now - start
-    table = rt.services.table
+    return reason, (args.mode, time.perf_counter() - start_wall, rt.now - start)
+
+
+def _report(ran: tuple[str, float, float], rt: Runtime, world: SimWorld, state: Path) -> str:
+    """The summary, read back from the closed store: closing records what the tree still
+    held (a vote taken just before a Ctrl-C, by ``Learn.shutdown``), which a summary read
+    before it left out while the store had it."""
+    from app.run_summary import format_summary, summarise
+    from app.store import Store, store_path
+
+    mode, wall, simulated = ran
     try:
-        data = summarise(rt.memory.store, run_id=rt.memory.run_id)
+        with Store.open(store_path(state), create=False, readonly=True) as store:
+            data = summarise(store, run_id=rt.memory.run_id)
     except StoreError as exc:  # a damaged older row: this run's own rows are committed
         raise UserError(
             f"{exc}; this run's data was committed, but the summary cannot read the store back"
         ) from None
-    report = "\n".join(
+    return "\n".join(
         [
-            f"simulated {simulated / 60:.1f} min of {args.mode} in the {world.room.name} "
+            f"simulated {simulated / 60:.1f} min of {mode} in the {world.room.name} "
             f"({world.room_label}) in {wall:.1f} s ({simulated / max(wall, 1e-9):.0f}x real "
             f"time); state in {state}",
-            format_summary(data, table.labels()),
+            format_summary(data, rt.services.table.labels()),
             f"ticks: {rt.stats.describe()}",
         ]
     )
-    return reason, report
