@@ -71,7 +71,8 @@ DEFAULT_BUDGET_S = 60.0
 #: What a sampler's ``poll`` returns once done: one number, or one per dimension.
 Reading = float | tuple[float, ...]
 
-_NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
+#: A sampler's and a dimension's name (``fullmatch``: ``$`` would let a trailing newline in).
+_NAME_RE = re.compile(r"[a-z][a-z0-9_]*")
 
 
 @runtime_checkable
@@ -169,7 +170,7 @@ def check_sampler(
     Raises :class:`SamplerError` naming the first problem.
     """
     name = getattr(sampler, "name", None)
-    if not isinstance(name, str) or not _NAME_RE.match(name):
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
         raise SamplerError(
             f"a sampler's name must be snake_case (like 'light_level'), got {name!r}"
         )
@@ -187,7 +188,7 @@ def check_sampler(
         )
     dims = tuple(declared)
     for d in dims:
-        if not isinstance(d, str) or not _NAME_RE.match(d):
+        if not isinstance(d, str) or not _NAME_RE.fullmatch(d):
             raise SamplerError(f"sampler {name!r}: dimension names must be snake_case, got {d!r}")
     if len(set(dims)) != len(dims):
         raise SamplerError(f"sampler {name!r}: dimension names must be unique, got {dims}")

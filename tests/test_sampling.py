@@ -416,3 +416,21 @@ def test_a_sampler_that_leaves_the_wheels_running_is_stopped_before_the_next(cap
     assert sample.raw == {"careless": 0.5, "still": 0.5}
     assert still.moving and not any(still.moving)  # never measured on a moving robot
     assert "attribute careless left the wheels running" in caplog.text
+
+
+# ---------------------------------------------------------------- names
+
+
+@pytest.mark.parametrize(
+    ("name", "dimensions"),
+    [("light\n", ()), ("hue", ("cos\n", "sin"))],
+    ids=["sampler", "dimension"],
+)
+def test_a_name_ending_in_a_newline_is_refused(name, dimensions):
+    """``$`` matches before a trailing newline: 'light\\n' passed for snake_case, and became a
+    config section nobody can write and a map dimension with a newline in it."""
+    plugin = Plugin(Scripted(name, dimensions=dimensions, bounds=(-1.0, 1.0)))
+    plugins = load_plugins(builtins=(), autoload=False, extra=[("test", plugin)])
+    (info,) = plugins.plugins
+    assert plugins.attributes == {}
+    assert len(info.errors) == 1 and "must be snake_case" in info.errors[0], info.errors
