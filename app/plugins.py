@@ -49,6 +49,7 @@ from app.sampling import (
     SettingsError,
     check_sampler,
     check_weight,
+    describe_exception,
     expand_bounds,
     map_dimensions,
     map_weights,
@@ -282,7 +283,7 @@ def _raised(exc: BaseException, module: str | None = None) -> str:
     ours = [f for f in frames if module and _in_package(f.filename, module)]
     frame = ours[-1] if ours else frames[-1] if frames else None
     where = f" (at {frame.filename}:{frame.lineno})" if frame is not None else ""
-    return f"{type(exc).__name__}: {exc}{where}"
+    return f"{describe_exception(exc)}{where}"
 
 
 def _in_package(filename: str, module: str) -> bool:
@@ -382,7 +383,7 @@ def _register(
     try:
         pm.register(c.obj, name=c.name)
     except Exception as exc:  # pluggy's validation: unknown arguments, registered twice, ...
-        return _refuse(c, f"cannot register: {type(exc).__name__}: {exc}")
+        return _refuse(c, f"cannot register: {describe_exception(exc)}")
 
     errors: list[str] = _hook_problems(pm, c)
     accepted: list[Attribute] = []
@@ -420,7 +421,7 @@ def _register(
                 continue
             except Exception as exc:  # a property that raises, a declaration of a wrong type
                 errors.append(
-                    f"sampler refused: reading its declarations raised {type(exc).__name__}: {exc}"
+                    f"sampler refused: reading its declarations raised {describe_exception(exc)}"
                 )
                 continue
             if attribute.name in taken and taken[attribute.name].plugin == c.name:

@@ -101,6 +101,36 @@ class SamplerError(ValueError):
     """A sampler does not follow the protocol (bad name, unit, bounds, weight, ...)."""
 
 
+# --------------------------------------------------------------------------------------------
+# A plugin's exceptions and values, as the app's messages show them
+
+
+def exception_text(exc: BaseException) -> str:
+    """The message of a plugin's exception, never raising: ``str()``, else ``repr()``, else
+    ``<unprintable TypeName>``.
+
+    A message is the plugin's code too: its ``__str__`` may raise (it reads an attribute its
+    ``__init__`` never set), and that must not crash the app while it says that the plugin
+    failed.
+    """
+    try:
+        return str(exc)
+    except Exception as failed:
+        note = f" (its __str__ raised {type(failed).__name__})"
+    try:
+        return repr(exc) + note
+    except Exception:
+        return f"<unprintable {type(exc).__name__}>{note}"
+
+
+def describe_exception(exc: BaseException) -> str:
+    """``TypeName: message`` (just ``TypeName`` for an empty message) of a plugin's exception,
+    as :func:`exception_text` says it; what every message about a plugin's failure says, so
+    each is safe to format and to log."""
+    text = exception_text(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 def on_circle(angle: float, period: float = 2 * math.pi) -> tuple[float, float]:
     """An angle as ``(cos, sin)``; ``period`` is a full turn in the angle's unit (180 for an
     OpenCV hue, 360 for degrees). Pair it with ``bounds = (-1.0, 1.0)``."""
@@ -334,16 +364,15 @@ class _Guard:
             )
             return False, f"{method}() called sys.exit({exc.code!r})"
         except Exception as exc:  # a plugin's bug must not stop the robot
+            problem = f"{method}() raised {describe_exception(exc)}"  # (its __str__ may raise)
             log.error(
-                "plugin %s: attribute %s: %s() raised %s: %s",
+                "plugin %s: attribute %s: %s",
                 self.attribute.plugin,
                 self.attribute.name,
-                method,
-                type(exc).__name__,
-                exc,
+                problem,
                 exc_info=log.isEnabledFor(logging.DEBUG),
             )
-            return False, f"{method}() raised {type(exc).__name__}: {exc}"
+            return False, problem
 
 
 def check_reading(attribute: Attribute, value: Any) -> tuple[float, ...]:
@@ -546,6 +575,8 @@ __all__ = [
     "Unavailable",
     "check_reading",
     "check_sampler",
+    "describe_exception",
+    "exception_text",
     "from_circle",
     "map_dimensions",
     "map_weights",

@@ -512,3 +512,44 @@ def test_an_interrupted_load_names_what_was_being_loaded(caplog):
     with pytest.raises(KeyboardInterrupt):
         load_plugins(autoload=False, builtins=(), extra=[("hangs", Hangs())])
     assert "interrupted while loading plugin hangs (code)" in caplog.text
+
+
+# ---------------------------------------------------------------- a plugin's odd exceptions
+
+SENSOR_ERROR = """
+class SensorError(Exception):
+    def __init__(self, code):
+        super().__init__()
+        self.cod = code
+
+    def __str__(self):
+        return f"sensor error {self.code}"  # (reads what __init__ never set)
+"""
+
+
+def test_a_hook_exception_whose_str_raises_is_the_plugins_error_not_a_crash(
+    site, capsys, monkeypatch
+):
+    from app.cli import main
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site(
+        "affecta-odd",
+        "affecta_odd",
+        SENSOR_ERROR
+        + "from app import hookimpl\n\n"
+        + "@hookimpl\ndef affecta_attributes(config):\n    raise SensorError(3)\n",
+    )
+    assert main(["plugins"]) == 1  # (listed with its error, as any broken plugin)
+    out = capsys.readouterr().out
+    assert "time_of_drive: unit s" in out  # the others are listed
+    assert "  error: affecta_attributes() raised SensorError: SensorError() (its __str__ " in out
+    assert "affecta_odd.py:" in out  # (and where it raised)
+
+
+def test_an_import_exception_whose_str_raises_refuses_the_plugin(site):
+    site("affecta-odd-import", "affecta_odd_import", SENSOR_ERROR + "raise SensorError(3)\n")
+    plugins = load_plugins(autoload=True)
+    (info,) = only_external(plugins)
+    assert not info.loaded and "import affecta_odd_import: SensorError: " in info.errors[0]
+    assert "time_of_drive" in plugins.attributes

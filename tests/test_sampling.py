@@ -418,6 +418,31 @@ def test_a_sampler_that_leaves_the_wheels_running_is_stopped_before_the_next(cap
     assert "attribute careless left the wheels running" in caplog.text
 
 
+# ---------------------------------------------------------------- a plugin's odd exceptions
+
+
+class SensorError(Exception):
+    """A plugin's exception whose ``__str__`` reads an attribute ``__init__`` never set."""
+
+    def __init__(self, code):
+        super().__init__()
+        self.cod = code
+
+    def __str__(self):
+        return f"sensor error {self.code}"
+
+
+def test_a_sampler_exception_whose_str_raises_is_missing_not_a_crash(caplog):
+    bad = Scripted("bad")
+    bad.poll = lambda: (_ for _ in ()).throw(SensorError(5))
+    sample, _, robot = run(attributes(bad, Scripted("good", 2.0)))
+    assert sample.raw == {"bad": None, "good": 2.0}
+    assert sample.faults["bad"].startswith("poll() raised SensorError: SensorError()")
+    assert "its __str__ raised AttributeError" in sample.faults["bad"]
+    assert "plugin test: attribute bad: poll() raised SensorError" in caplog.text
+    assert robot.base.stops >= 1
+
+
 # ---------------------------------------------------------------- names
 
 
