@@ -51,6 +51,7 @@ from app.sampling import (
     check_weight,
     describe_exception,
     expand_bounds,
+    is_interrupt,
     map_dimensions,
     map_weights,
 )
@@ -197,7 +198,9 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
         c = _Candidate(name, __version__, BUILTIN_SOURCE, module)
         try:
             c.obj = importlib.import_module(module)
-        except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
+        except BaseException as exc:  # (a sys.exit() on import must not end the app either)
+            if is_interrupt(exc):  # (Ctrl-C, SIGTERM: a hung import must stay interruptible)
+                raise
             log.debug("plugin %s: importing %s failed", name, module, exc_info=True)
             c.error = f"cannot import {module}: {_raised(exc, module)}"
         out.append(c)
@@ -266,7 +269,9 @@ def _import_entry_point(ep: metadata.EntryPoint) -> tuple[Any, str | None]:
     try:
         with _loading(f"plugin {ep.name} ({_distribution_name(ep)}): importing {ep.value}"):
             return ep.load(), None
-    except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
+    except BaseException as exc:  # (a sys.exit() on import must not end the app either)
+        if is_interrupt(exc):  # (Ctrl-C, SIGTERM: a hung import must stay interruptible)
+            raise
         log.debug("plugin %s: importing %s failed", ep.name, ep.value, exc_info=True)
         return None, f"cannot import {ep.value}: {_raised(exc, ep.module)}"
 
@@ -350,8 +355,9 @@ def _loading(what: str) -> Iterator[None]:
     hook waiting on a device, a lock, the network): otherwise nothing tells which plugin."""
     try:
         yield
-    except KeyboardInterrupt:
-        log.error("interrupted while loading %s; is it stuck? (-vv logs each step)", what)
+    except BaseException as exc:
+        if is_interrupt(exc):  # (Ctrl-C, or SIGTERM while a command starts)
+            log.error("interrupted while loading %s; is it stuck? (-vv logs each step)", what)
         raise
 
 
@@ -382,7 +388,9 @@ def _register(
         )
     try:
         pm.register(c.obj, name=c.name)
-    except Exception as exc:  # pluggy's validation: unknown arguments, registered twice, ...
+    except BaseException as exc:  # pluggy's validation (unknown arguments, ...), or the
+        if is_interrupt(exc):  # plugin's own attribute raising as pluggy reads it
+            raise
         return _refuse(c, f"cannot register: {describe_exception(exc)}")
 
     errors: list[str] = _hook_problems(pm, c)
@@ -397,7 +405,9 @@ def _register(
         except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
             where = f"attributes.{exc.attribute}.settings"
             raise ConfigError(config.source, where, f"plugin {c.name}: {exc}") from None
-        except (Exception, SystemExit) as exc:  # (a hook's sys.exit() is its error too)
+        except BaseException as exc:  # (a hook's sys.exit(), a CancelledError: its error too)
+            if is_interrupt(exc):
+                raise
             log.debug("plugin %s: affecta_attributes() raised", c.name, exc_info=True)
             home = getattr(impl.function, "__module__", None) or c.module
             errors.append(f"affecta_attributes() raised {_raised(exc, home)}")
@@ -411,7 +421,14 @@ def _register(
         if isinstance(result, str | bytes) or not isinstance(result, Sequence | set | frozenset):
             errors.append(f"affecta_attributes() must return a list of samplers, got {result!r}")
             continue
-        for sampler in result:
+        try:
+            samplers = list(result)  # (a sequence of its own making runs its code)
+        except BaseException as exc:
+            if is_interrupt(exc):
+                raise
+            errors.append(f"reading what affecta_attributes() returned raised {_raised(exc)}")
+            continue
+        for sampler in samplers:
             try:
                 attribute = _resolve(sampler, c.name, config, builtin=c.source == BUILTIN_SOURCE)
             except ConfigError:
@@ -419,7 +436,9 @@ def _register(
             except SamplerError as exc:
                 errors.append(f"sampler refused: {exc}")
                 continue
-            except Exception as exc:  # a property that raises, a declaration of a wrong type
+            except BaseException as exc:  # a property that raises, a declaration of a wrong type
+                if is_interrupt(exc):
+                    raise
                 errors.append(
                     f"sampler refused: reading its declarations raised {describe_exception(exc)}"
                 )

@@ -54,6 +54,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -105,6 +106,35 @@ class SamplerError(ValueError):
 # A plugin's exceptions and values, as the app's messages show them
 
 
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc``, out of a plugin's code, is someone stopping the app (to pass on) rather
+    than the plugin failing (to contain).
+
+    A stop arrives as an exception raised from a signal handler in whatever code is running,
+    a plugin's as much as the app's: Ctrl-C and the loop's SIGINT/SIGTERM handler raise
+    :class:`KeyboardInterrupt` (:class:`app.runtime.StuckTick` for a tick stuck in a plugin),
+    and while a command starts (the plugins loading) SIGTERM raises :class:`SystemExit` from
+    :class:`app.commands._common.StartupSignals`. Anything else, ``asyncio.CancelledError``,
+    ``GeneratorExit``, a plugin's own ``sys.exit()``, is the plugin's failure: a plugin must not
+    be able to end the app, and a user must always be able to.
+    """
+    if isinstance(exc, KeyboardInterrupt):
+        return True
+    return isinstance(exc, SystemExit) and _raised_by_startup_signal(exc)
+
+
+def _raised_by_startup_signal(exc: SystemExit) -> bool:
+    """Whether the innermost frame of ``exc`` is StartupSignals' SIGTERM handler (a
+    ``sys.exit()`` in a plugin raises in the plugin's frame instead)."""
+    common = sys.modules.get("app.commands._common")  # (not imported: no handler installed)
+    handler = getattr(getattr(common, "StartupSignals", None), "_raise", None)
+    code = getattr(handler, "__code__", None)
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return code is not None and tb is not None and tb.tb_frame.f_code is code
+
+
 def exception_text(exc: BaseException) -> str:
     """The message of a plugin's exception, never raising: ``str()``, else ``repr()``, else
     ``<unprintable TypeName>``.
@@ -115,11 +145,15 @@ def exception_text(exc: BaseException) -> str:
     """
     try:
         return str(exc)
-    except Exception as failed:
+    except BaseException as failed:
+        if is_interrupt(failed):
+            raise
         note = f" (its __str__ raised {type(failed).__name__})"
     try:
         return repr(exc) + note
-    except Exception:
+    except BaseException as failed:
+        if is_interrupt(failed):
+            raise
         return f"<unprintable {type(exc).__name__}>{note}"
 
 
@@ -346,7 +380,13 @@ class Unavailable:
 
 
 class _Guard:
-    """Calls a sampler's methods, turning anything it raises into a logged fault."""
+    """Calls a sampler's methods, turning anything it raises into a logged fault.
+
+    Anything means any :class:`BaseException` (``asyncio.CancelledError`` from a plugin's
+    event loop is one that is not an :class:`Exception`) except a stop (:func:`is_interrupt`):
+    Ctrl-C and SIGTERM must still break out of a plugin that hangs. What the fault says is
+    :func:`describe_exception`'s, which never raises.
+    """
 
     def __init__(self, attribute: Attribute) -> None:
         self.attribute = attribute
@@ -354,22 +394,21 @@ class _Guard:
     def call(self, method: str, *args: Any) -> tuple[bool, Any]:
         try:
             return True, getattr(self.attribute.sampler, method)(*args)
-        except SystemExit as exc:  # sys.exit() in a plugin ends the sample, not the app
+        except BaseException as exc:  # a plugin's bug must not stop the robot
+            if is_interrupt(exc):
+                raise
+            if isinstance(exc, SystemExit):  # sys.exit() ends the sample, not the app
+                problem = f"{method}() called sys.exit({exc.code!r})"
+                detail = "; ignored"
+            else:
+                problem = f"{method}() raised {describe_exception(exc)}"
+                detail = ""
             log.error(
-                "plugin %s: attribute %s: %s() called sys.exit(%r); ignored",
-                self.attribute.plugin,
-                self.attribute.name,
-                method,
-                exc.code,
-            )
-            return False, f"{method}() called sys.exit({exc.code!r})"
-        except Exception as exc:  # a plugin's bug must not stop the robot
-            problem = f"{method}() raised {describe_exception(exc)}"  # (its __str__ may raise)
-            log.error(
-                "plugin %s: attribute %s: %s",
+                "plugin %s: attribute %s: %s%s",
                 self.attribute.plugin,
                 self.attribute.name,
                 problem,
+                detail,
                 exc_info=log.isEnabledFor(logging.DEBUG),
             )
             return False, problem
@@ -578,6 +617,7 @@ __all__ = [
     "describe_exception",
     "exception_text",
     "from_circle",
+    "is_interrupt",
     "map_dimensions",
     "map_weights",
     "normalise",

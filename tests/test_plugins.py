@@ -553,3 +553,91 @@ def test_an_import_exception_whose_str_raises_refuses_the_plugin(site):
     (info,) = only_external(plugins)
     assert not info.loaded and "import affecta_odd_import: SensorError: " in info.errors[0]
     assert "time_of_drive" in plugins.attributes
+
+
+@pytest.mark.parametrize(
+    "raise_it", ["import asyncio\nraise asyncio.CancelledError()", "raise GeneratorExit"]
+)
+def test_an_import_raising_a_base_exception_refuses_the_plugin_not_the_app(site, raise_it):
+    module = f"affecta_base_{len(raise_it)}"  # (one module name per case: sys.modules keeps it)
+    site("affecta-base", module, raise_it + "\n")
+    plugins = load_plugins(autoload=True)
+    (info,) = only_external(plugins)
+    assert not info.loaded and info.errors[0].startswith(f"cannot import {module}: ")
+    assert info.errors[0].split(": ")[1].split(" ")[0] in ("CancelledError", "GeneratorExit")
+    assert "time_of_drive" in plugins.attributes  # the built-ins are measured
+
+
+def test_a_built_in_raising_a_base_exception_on_import_is_refused(tmp_path, monkeypatch):
+    (tmp_path / "cancelled_on_import.py").write_text(
+        "import asyncio\nraise asyncio.CancelledError\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    plugins = load_plugins(autoload=False, builtins=(("cancelled", "cancelled_on_import"),))
+    (info,) = plugins.plugins
+    assert not info.loaded and "CancelledError" in info.errors[0]
+
+
+def test_a_hook_or_a_declaration_raising_a_base_exception_is_the_plugins_error():
+    import asyncio
+
+    class Cancelled:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise asyncio.CancelledError
+
+    class Declares:
+        unit = "u"
+        bounds = (0.0, 1.0)
+        weight = 1.0
+
+        @property
+        def name(self):
+            raise GeneratorExit
+
+    class OffersIt:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return [Declares()]
+
+    plugins = load_plugins(
+        autoload=False, builtins=(), extra=[("cancelled", Cancelled()), ("declares", OffersIt())]
+    )
+    errors = {p.name: p.errors for p in plugins.plugins}
+    assert errors["cancelled"][0].startswith("affecta_attributes() raised CancelledError (at ")
+    assert errors["declares"] == ("sampler refused: reading its declarations raised GeneratorExit",)
+
+
+def test_sigterm_while_a_plugin_loads_at_start_still_stops_the_command(caplog):
+    """While a command starts, SIGTERM raises SystemExit (StartupSignals) in whatever runs: a
+    plugin's hook that waits must pass it on, not have it taken for the plugin's sys.exit()
+    (the command then went on as if nothing had been asked)."""
+    import os
+    import signal
+    import time
+
+    from app.commands._common import StartupSignals
+
+    class Waits:
+        @hookimpl
+        def affecta_attributes(self, config):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(60)  # (on a device that never answers; the signal breaks in)
+
+    with StartupSignals(), pytest.raises(SystemExit) as stopped:
+        load_plugins(autoload=False, builtins=(), extra=[("waits", Waits())])
+    assert stopped.value.code == 128 + signal.SIGTERM
+    assert "interrupted while loading plugin waits (code)" in caplog.text
+
+
+def test_a_plugins_own_sys_exit_while_startup_signals_are_on_is_still_its_error():
+    class Quits:
+        @hookimpl
+        def affecta_attributes(self, config):
+            sys.exit(143)
+
+    from app.commands._common import StartupSignals
+
+    with StartupSignals():
+        plugins = load_plugins(autoload=False, builtins=(), extra=[("quits", Quits())])
+    assert plugins.plugins[0].errors[0].startswith("affecta_attributes() raised SystemExit: 143")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import sys
@@ -12,6 +13,7 @@ import pytest
 from app import hookimpl
 from app.clock import VirtualClock
 from app.plugins import load_plugins
+from app.runtime import StuckTick
 from app.sampling import (
     SampleRun,
     check_reading,
@@ -441,6 +443,44 @@ def test_a_sampler_exception_whose_str_raises_is_missing_not_a_crash(caplog):
     assert "its __str__ raised AttributeError" in sample.faults["bad"]
     assert "plugin test: attribute bad: poll() raised SensorError" in caplog.text
     assert robot.base.stops >= 1
+
+
+def _raiser(exc):
+    def method(*args):
+        raise exc
+
+    return method
+
+
+@pytest.mark.parametrize("method", ["start", "poll"])
+@pytest.mark.parametrize("exc", [asyncio.CancelledError(), GeneratorExit()], ids=type)
+def test_a_sampler_raising_a_base_exception_is_missing_not_the_end_of_the_app(method, exc, caplog):
+    """asyncio.CancelledError (a plugin's event loop) is no Exception, and used to end the app."""
+    bad = Scripted("bad")
+    setattr(bad, method, _raiser(exc))
+    sample, _, robot = run(attributes(bad, Scripted("good", 2.0)))
+    assert sample.raw == {"bad": None, "good": 2.0}
+    assert sample.faults["bad"] == f"{method}() raised {type(exc).__name__}"
+    assert f"plugin test: attribute bad: {method}() raised {type(exc).__name__}" in caplog.text
+    assert robot.base.stops >= 1
+
+
+def test_a_cancel_raising_a_base_exception_is_contained(caplog):
+    bad = Scripted("bad", fail_in="poll")
+    bad.cancel = _raiser(asyncio.CancelledError())
+    sample, _, _ = run(attributes(bad, Scripted("good")))
+    assert sample.raw == {"bad": None, "good": 5.0}
+    assert "cancel() raised CancelledError" in caplog.text
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt(), StuckTick("stuck in a poll")], ids=type)
+def test_a_ctrl_c_or_a_stuck_tick_in_a_sampler_still_stops_the_app(exc):
+    """Ctrl-C and the loop's SIGTERM handler raise through whatever code runs: a sampler's
+    call must pass them on, or a hung plugin could not be interrupted."""
+    bad = Scripted("bad")
+    bad.poll = _raiser(exc)
+    with pytest.raises(type(exc)):
+        run(attributes(bad, Scripted("good")))
 
 
 # ---------------------------------------------------------------- names
