@@ -50,10 +50,12 @@ from app.sampling import (
     check_sampler,
     check_weight,
     describe_exception,
+    exception_text,
     expand_bounds,
     is_interrupt,
     map_dimensions,
     map_weights,
+    short_repr,
 )
 
 log = logging.getLogger(__name__)
@@ -404,7 +406,8 @@ def _register(
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
         except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
             where = f"attributes.{exc.attribute}.settings"
-            raise ConfigError(config.source, where, f"plugin {c.name}: {exc}") from None
+            message = f"plugin {c.name}: {exception_text(exc)}"
+            raise ConfigError(config.source, where, message) from None
         except BaseException as exc:  # (a hook's sys.exit(), a CancelledError: its error too)
             if is_interrupt(exc):
                 raise
@@ -419,7 +422,9 @@ def _register(
             )
             continue
         if isinstance(result, str | bytes) or not isinstance(result, Sequence | set | frozenset):
-            errors.append(f"affecta_attributes() must return a list of samplers, got {result!r}")
+            errors.append(
+                f"affecta_attributes() must return a list of samplers, got {short_repr(result)}"
+            )
             continue
         try:
             samplers = list(result)  # (a sequence of its own making runs its code)

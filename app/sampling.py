@@ -54,6 +54,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import reprlib
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -74,6 +75,11 @@ Reading = float | tuple[float, ...]
 
 #: A sampler's and a dimension's name (``fullmatch``: ``$`` would let a trailing newline in).
 _NAME_RE = re.compile(r"[a-z][a-z0-9_]*")
+
+#: The most characters of a plugin's value (a reading, a declaration) an error message shows.
+REPR_LIMIT = 80
+#: The most characters of a plugin's exception message (or a fault's reason) a log line shows.
+TEXT_LIMIT = 300
 
 
 @runtime_checkable
@@ -135,34 +141,78 @@ def _raised_by_startup_signal(exc: SystemExit) -> bool:
     return code is not None and tb is not None and tb.tb_frame.f_code is code
 
 
-def exception_text(exc: BaseException) -> str:
-    """The message of a plugin's exception, never raising: ``str()``, else ``repr()``, else
-    ``<unprintable TypeName>``.
+def exception_text(exc: BaseException, limit: int = TEXT_LIMIT) -> str:
+    """The message of a plugin's exception, at most ``limit`` characters (and a note of the
+    length), and never raising: ``str()``, else ``repr()``, else ``<unprintable TypeName>``.
 
     A message is the plugin's code too: its ``__str__`` may raise (it reads an attribute its
-    ``__init__`` never set), and that must not crash the app while it says that the plugin
-    failed.
+    ``__init__`` never set), or the message may be megabytes long, and either must not crash
+    the app or flood the log while it says that the plugin failed.
     """
     try:
-        return str(exc)
+        return shorten(str(exc), limit)
     except BaseException as failed:
         if is_interrupt(failed):
             raise
         note = f" (its __str__ raised {type(failed).__name__})"
     try:
-        return repr(exc) + note
+        return shorten(repr(exc), limit) + note
     except BaseException as failed:
         if is_interrupt(failed):
             raise
         return f"<unprintable {type(exc).__name__}>{note}"
 
 
-def describe_exception(exc: BaseException) -> str:
+def describe_exception(exc: BaseException, limit: int = TEXT_LIMIT) -> str:
     """``TypeName: message`` (just ``TypeName`` for an empty message) of a plugin's exception,
-    as :func:`exception_text` says it; what every message about a plugin's failure says, so
-    each is safe to format and to log."""
-    text = exception_text(exc)
+    bounded as :func:`exception_text` bounds it; what every message about a plugin's failure
+    says, so each is safe to format and to log."""
+    text = exception_text(exc, limit)
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+class _BoundedRepr(reprlib.Repr):
+    """:mod:`reprlib` (a container shows its first few items, a string its first characters,
+    so a reading of five million numbers costs a few items' ``repr``) with bytes cut before
+    their ``repr`` too, and an int too long for ``repr`` (over 4300 digits) said by its size."""
+
+    def repr_bytes(self, x: bytes, level: int) -> str:
+        if len(x) <= self.maxstring:
+            return repr(x)
+        return repr(x[: self.maxstring]) + "..."
+
+    def repr_int(self, x: int, level: int) -> str:
+        try:
+            return super().repr_int(x, level)
+        except ValueError:  # (Python refuses to write out an int that long)
+            return f"<an int of {x.bit_length()} bits>"
+
+
+_REPR = _BoundedRepr()
+_REPR.maxlevel = 3
+_REPR.maxtuple = _REPR.maxlist = _REPR.maxarray = _REPR.maxdeque = 8
+_REPR.maxdict = _REPR.maxset = _REPR.maxfrozenset = 8
+_REPR.maxstring = _REPR.maxlong = _REPR.maxother = REPR_LIMIT
+
+
+def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:
+    """``repr(value)`` of a plugin's value (a reading, a declaration), at most ``limit``
+    characters, for a message: cheap whatever the size of ``value``, and never raising."""
+    try:
+        text = _REPR.repr(value)
+    except BaseException as failed:
+        if is_interrupt(failed):
+            raise
+        text = f"<unprintable {type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def shorten(text: str, limit: int = TEXT_LIMIT) -> str:
+    """``text`` cut to ``limit`` characters, saying how long it was: a message from a plugin
+    (or about one) in a log line."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
 
 
 def on_circle(angle: float, period: float = 2 * math.pi) -> tuple[float, float]:
@@ -236,26 +286,30 @@ def check_sampler(
     name = getattr(sampler, "name", None)
     if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
         raise SamplerError(
-            f"a sampler's name must be snake_case (like 'light_level'), got {name!r}"
+            f"a sampler's name must be snake_case (like 'light_level'), got {short_repr(name)}"
         )
     for method in ("start", "poll", "cancel"):
         if not callable(getattr(sampler, method, None)):
             raise SamplerError(f"sampler {name!r} has no {method}() method")
     unit = getattr(sampler, "unit", None)
     if not isinstance(unit, str):
-        raise SamplerError(f"sampler {name!r}: unit must be a string, got {unit!r}")
+        raise SamplerError(f"sampler {name!r}: unit must be a string, got {short_repr(unit)}")
     declared = getattr(sampler, "dimensions", ()) or ()
     if isinstance(declared, str | bytes) or not isinstance(declared, Sequence):
         raise SamplerError(
             f"sampler {name!r}: dimensions must be a tuple of names (like ('cos', 'sin'); "
-            f"a single name needs its comma: ('cos',)), got {declared!r}"
+            f"a single name needs its comma: ('cos',)), got {short_repr(declared)}"
         )
     dims = tuple(declared)
     for d in dims:
         if not isinstance(d, str) or not _NAME_RE.fullmatch(d):
-            raise SamplerError(f"sampler {name!r}: dimension names must be snake_case, got {d!r}")
+            raise SamplerError(
+                f"sampler {name!r}: dimension names must be snake_case, got {short_repr(d)}"
+            )
     if len(set(dims)) != len(dims):
-        raise SamplerError(f"sampler {name!r}: dimension names must be unique, got {dims}")
+        raise SamplerError(
+            f"sampler {name!r}: dimension names must be unique, got {short_repr(dims)}"
+        )
     bounds = expand_bounds(getattr(sampler, "bounds", None), max(1, len(dims)), name)
     weight = getattr(sampler, "weight", None)
     check_weight(weight, f"sampler {name!r}")
@@ -264,9 +318,9 @@ def check_sampler(
 
 def check_weight(weight: Any, what: str) -> float:
     if isinstance(weight, bool) or not isinstance(weight, int | float):
-        raise SamplerError(f"{what}: weight must be a number, got {weight!r}")
+        raise SamplerError(f"{what}: weight must be a number, got {short_repr(weight)}")
     if not (math.isfinite(weight) and weight >= 0):
-        raise SamplerError(f"{what}: weight must be finite and >= 0, got {weight!r}")
+        raise SamplerError(f"{what}: weight must be finite and >= 0, got {short_repr(weight)}")
     return float(weight)
 
 
@@ -281,10 +335,12 @@ def expand_bounds(bounds: Any, n: int, name: str) -> tuple[tuple[float, float], 
         except (TypeError, ValueError, IndexError):
             raise SamplerError(
                 f"sampler {name!r}: bounds must be (low, high), or one such pair for each of "
-                f"its {n} dimensions, got {bounds!r}"
+                f"its {n} dimensions, got {short_repr(bounds)}"
             ) from None
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
-            raise SamplerError(f"sampler {name!r}: bounds need finite low < high, got {bounds!r}")
+            raise SamplerError(
+                f"sampler {name!r}: bounds need finite low < high, got {short_repr(bounds)}"
+            )
         return low, high
 
     def is_pairs(value: Any) -> bool:
@@ -299,7 +355,7 @@ def expand_bounds(bounds: Any, n: int, name: str) -> tuple[tuple[float, float], 
         if len(bounds) != n:
             raise SamplerError(
                 f"sampler {name!r}: {len(bounds)} bounds pairs for its {n} dimension(s), "
-                f"got {bounds!r}"
+                f"got {short_repr(bounds)}"
             )
         return tuple(pair(b) for b in bounds)
     return (pair(bounds),) * n
@@ -385,7 +441,7 @@ class _Guard:
     Anything means any :class:`BaseException` (``asyncio.CancelledError`` from a plugin's
     event loop is one that is not an :class:`Exception`) except a stop (:func:`is_interrupt`):
     Ctrl-C and SIGTERM must still break out of a plugin that hangs. What the fault says is
-    :func:`describe_exception`'s, which never raises.
+    bounded (:func:`describe_exception`), as it goes to the log and to the sample's faults.
     """
 
     def __init__(self, attribute: Attribute) -> None:
@@ -398,7 +454,7 @@ class _Guard:
             if is_interrupt(exc):
                 raise
             if isinstance(exc, SystemExit):  # sys.exit() ends the sample, not the app
-                problem = f"{method}() called sys.exit({exc.code!r})"
+                problem = f"{method}() called sys.exit({short_repr(exc.code)})"
                 detail = "; ignored"
             else:
                 problem = f"{method}() raised {describe_exception(exc)}"
@@ -419,27 +475,24 @@ def check_reading(attribute: Attribute, value: Any) -> tuple[float, ...]:
     n = len(attribute.map_dimensions)
     if attribute.dimensions:
         if not isinstance(value, tuple | list) or len(value) != n:
-            raise ValueError(f"returned {value!r}, expected a tuple of {n} numbers")
+            raise ValueError(f"returned {short_repr(value)}, expected a tuple of {n} numbers")
         values = tuple(value)
     else:
         values = (value,)
     out: list[float] = []
     for v in values:
         if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
-            raise ValueError(f"returned {value!r} ({type(v).__name__}), expected a number")
+            raise ValueError(
+                f"returned {short_repr(value)} ({type(v).__name__}), expected a number"
+            )
         try:
             f = float(v)
         except OverflowError:  # an int beyond any float (10**400, say)
-            raise ValueError(f"returned {_short(value)}, too large for a number") from None
+            raise ValueError(f"returned {short_repr(value)}, too large for a number") from None
         if not math.isfinite(f):
-            raise ValueError(f"returned {value!r}, which is not finite")
+            raise ValueError(f"returned {short_repr(value)}, which is not finite")
         out.append(f)
     return tuple(out)
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _stop_base(robot: Any) -> None:
@@ -622,4 +675,6 @@ __all__ = [
     "map_weights",
     "normalise",
     "on_circle",
+    "short_repr",
+    "shorten",
 ]

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
-from app.sampling import Sample, SampleRun, map_weights
+from app.sampling import Sample, SampleRun, map_weights, shorten
 from behaviors.common import BUMPS_HANDLED, SAMPLE, Step
 
 log = logging.getLogger(__name__)
@@ -85,9 +85,9 @@ class MeasureContext(Step):
         if sample is None:
             return Status.RUNNING
         if sample.faults:
-            log.info(
-                "measure: missing %s", ", ".join(f"{k} ({v})" for k, v in sample.faults.items())
-            )
+            # (each reason bounded: it may carry a plugin's exception message, megabytes long)
+            missing = ", ".join(f"{k} ({shorten(v)})" for k, v in sample.faults.items())
+            log.info("measure: missing %s", missing)
         self._taken.append(sample)
         if len(self._taken) < self.samples:
             self._run = SampleRun(self.s.attributes, self.s.robot, self.s.clock)

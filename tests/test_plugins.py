@@ -641,3 +641,24 @@ def test_a_plugins_own_sys_exit_while_startup_signals_are_on_is_still_its_error(
     with StartupSignals():
         plugins = load_plugins(autoload=False, builtins=(), extra=[("quits", Quits())])
     assert plugins.plugins[0].errors[0].startswith("affecta_attributes() raised SystemExit: 143")
+
+
+def test_a_huge_exception_message_at_load_is_listed_bounded(site, caplog):
+    site("affecta-loud", "affecta_loud", 'raise RuntimeError("x" * 10_000_000)\n')
+    plugins = load_plugins(autoload=True, builtins=())
+    (info,) = plugins.plugins
+    assert info.errors[0].startswith("cannot import affecta_loud: RuntimeError: xxx")
+    assert "... (10000000 characters) (at " in info.errors[0] and len(info.errors[0]) < 1000
+    assert max(len(r.getMessage()) for r in caplog.records) < 1000
+
+
+def test_a_wrong_return_is_said_in_bounded_length():
+    class ReturnsAString:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return "x" * 10_000_000
+
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("odd", ReturnsAString())])
+    (error,) = plugins.plugins[0].errors
+    assert error.startswith("affecta_attributes() must return a list of samplers, got 'xxx")
+    assert len(error) < 1000

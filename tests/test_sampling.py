@@ -6,6 +6,7 @@ import asyncio
 import logging
 import math
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -481,6 +482,96 @@ def test_a_ctrl_c_or_a_stuck_tick_in_a_sampler_still_stops_the_app(exc):
     bad.poll = _raiser(exc)
     with pytest.raises(type(exc)):
         run(attributes(bad, Scripted("good")))
+
+
+# ---------------------------------------------------------------- huge readings and messages
+
+#: Generous: a log line about a plugin is a few hundred characters, never megabytes.
+LINE_LIMIT = 1000
+
+
+def longest_line(caplog):
+    return max(len(r.getMessage()) for r in caplog.records)
+
+
+@pytest.mark.parametrize(
+    ("value", "dimensions", "says"),
+    [
+        ([0.5] * 5_000_000, (), "returned [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, ...] (list)"),
+        (tuple([0.5] * 5_000_000), ("a", "b"), "expected a tuple of 2 numbers"),
+        ("x" * 10_000_000, (), "expected a number"),
+        (10**5000, (), "returned <an int of 16610 bits>, too large for a number"),
+    ],
+    ids=["list", "tuple", "str", "int"],
+)
+def test_a_huge_reading_is_missing_and_logged_in_a_line_of_bounded_length(
+    value, dimensions, says, caplog
+):
+    bounds = (0.0, 1.0)
+    bad = Scripted("bad", value, ticks=1, dimensions=dimensions, bounds=bounds)
+    sample, _, _ = run(attributes(bad, Scripted("good", 2.0)))
+    assert sample.raw["good"] == 2.0 and all(
+        sample.raw[d] is None for d in sample.raw if d != "good"
+    )
+    assert says in sample.faults["bad"] and len(sample.faults["bad"]) < LINE_LIMIT
+    assert says in caplog.text and longest_line(caplog) < LINE_LIMIT
+
+
+class Counted:
+    """A list item that counts how often it is repr'd."""
+
+    reprs = 0
+
+    def __repr__(self):
+        Counted.reprs += 1
+        return "Counted()"
+
+
+def test_saying_a_wrong_reading_reprs_a_few_of_its_items_not_all():
+    """Bounding a five-million-item reading's repr after making it still writes 25 MB each
+    sample (and the time is blamed on the plugin's poll): only the items shown are repr'd."""
+    (attr,) = attributes(Scripted("a"))
+    Counted.reprs = 0
+    with pytest.raises(ValueError, match=r"returned \[Counted\(\), Counted\(\), .*\.\.\. \(list\)"):
+        check_reading(attr, [Counted() for _ in range(10_000)])
+    assert Counted.reprs < 20
+
+
+def test_a_huge_exception_message_is_logged_bounded_once_and_in_the_fault(caplog):
+    bad = Scripted("bad")
+    bad.poll = _raiser(RuntimeError("x" * 10_000_000))
+    sample, _, _ = run(attributes(bad, Scripted("good")))
+    fault = sample.faults["bad"]
+    assert fault.startswith("poll() raised RuntimeError: xxx") and len(fault) < LINE_LIMIT
+    assert fault.endswith("... (10000000 characters)")  # (cut, and says so)
+    assert longest_line(caplog) < LINE_LIMIT
+
+
+def test_measure_says_what_is_missing_in_a_line_of_bounded_length(caplog):
+    """The tree's Measure context logs each missing attribute with its reason: once more the
+    plugin's message, which must not be written out in full there either."""
+    from py_trees.common import Status
+
+    from behaviors.common import init_blackboard
+    from behaviors.measure import MeasureContext
+
+    init_blackboard()
+    bad = Scripted("bad", ticks=1)
+    bad.poll = _raiser(RuntimeError("x" * 10_000_000))
+    step = MeasureContext()
+    step.services = SimpleNamespace(
+        attributes=attributes(bad, Scripted("good", ticks=1)), robot=Robot(), clock=VirtualClock()
+    )
+    with caplog.at_level(logging.INFO):
+        for _ in range(10):
+            step.tick_once()
+            if step.status != Status.RUNNING:
+                break
+    assert step.status == Status.SUCCESS  # measured what it could: good
+    (line,) = [r.getMessage() for r in caplog.records if r.getMessage().startswith("measure:")]
+    assert line.startswith("measure: missing bad (poll() raised RuntimeError: xxx")
+    assert len(line) < LINE_LIMIT
+    assert longest_line(caplog) < LINE_LIMIT
 
 
 # ---------------------------------------------------------------- names
