@@ -325,7 +325,8 @@ def load_plugins(
     naming an attribute no loaded plugin provides, unless some plugin has errors or
     ``keep_unknown_sections`` (a caller with a stored map at hand: then such sections are
     :attr:`Plugins.unclaimed_sections`, for :meth:`Plugins.check_sections`), and for a
-    section whose own values are wrong (bounds, a plugin's settings it refuses).
+    section whose own values are wrong (bounds, settings the config gives that their plugin
+    refuses).
     """
     config = config if config is not None else Config()
     if autoload is None:
@@ -405,9 +406,8 @@ def _register(
         try:
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
         except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
-            where = f"attributes.{exc.attribute}.settings"
-            message = f"plugin {c.name}: {exception_text(exc)}"
-            raise ConfigError(config.source, where, message) from None
+            errors.append(_settings_refused(c, exc, config))
+            continue
         except BaseException as exc:  # (a hook's sys.exit(), a CancelledError: its error too)
             if is_interrupt(exc):
                 raise
@@ -473,6 +473,29 @@ def _register(
         c.module,
         attributes=tuple(sorted(accepted, key=lambda a: a.name)),
         errors=tuple(errors),
+    )
+
+
+def _settings_refused(c: _Candidate, exc: SettingsError, config: Config) -> str:
+    """What the plugin's refusal of its settings is: a ConfigError at
+    ``attributes.NAME.settings`` when the config gives settings there (a typo, a bad value:
+    the user's to fix, said where it is, never a missing attribute), else the plugin's error.
+
+    Without any settings of its own in the config, a plugin that needs some (a required
+    setting: a port, a calibration file) is not yet set up rather than the config wrong: a
+    config error there would make ``affecta plugins`` list nothing and have ``affecta
+    doctor`` ask to fix a section nobody wrote. So it is listed like a broken plugin (its
+    attributes left out), and its error says which table to add.
+    """
+    name = exc.attribute
+    where = f"attributes.{name}.settings"
+    message = exception_text(exc)
+    section = config.attributes.get(name) if isinstance(name, str) else None
+    if section is not None and section.settings:
+        raise ConfigError(config.source, where, f"plugin {c.name}: {message}") from None
+    return (
+        f"{where}: {message}; the config ({config.source}) has no settings for it: add an "
+        f"[{where}] table with what the plugin needs"
     )
 
 

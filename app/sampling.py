@@ -404,7 +404,10 @@ def map_weights(attributes: Sequence[Attribute]) -> list[float]:
 class SettingsError(ValueError):
     """What a plugin's hook raises to refuse its own settings (``[attributes.NAME.settings]``):
     the app shows it as a config error at that key (exit 2) instead of taking the plugin for
-    broken, so a typo in a setting is said, never turned into a missing attribute."""
+    broken, so a typo in a setting is said, never turned into a missing attribute. While the
+    config has no settings for it at all (a required one is missing), the plugin is listed
+    with the error instead, as a broken one: there is no typo to point at, and the other
+    plugins must still be listed."""
 
     def __init__(self, attribute: str, message: str) -> None:
         self.attribute = attribute

@@ -400,8 +400,9 @@ def test_a_plugin_refusing_its_settings_is_a_config_error_and_built_ins_take_non
         def affecta_attributes(self, config):
             raise SettingsError("size", "unknown setting(s) ['frame']")
 
+    given = config_from_dict({"attributes": {"size": {"settings": {"frame": 5}}}})
     with pytest.raises(ConfigError, match=r"attributes\.size\.settings: plugin picky: unknown"):
-        load_plugins(autoload=False, builtins=(), extra=[("picky", Picky())])
+        load_plugins(given, autoload=False, builtins=(), extra=[("picky", Picky())])
     typo = config_from_dict({"attributes": {"audio_level": {"settings": {"window": 2}}}})
     with pytest.raises(ConfigError, match=r"audio_level\.settings: the built-in audio_level has"):
         load_plugins(typo, autoload=False)
@@ -662,3 +663,72 @@ def test_a_wrong_return_is_said_in_bounded_length():
     (error,) = plugins.plugins[0].errors
     assert error.startswith("affecta_attributes() must return a list of samplers, got 'xxx")
     assert len(error) < 1000
+
+
+# ---------------------------------------------------------------- a plugin not set up yet
+
+NEEDS_A_PORT = """
+from app import hookimpl
+from app.sampling import SettingsError
+
+@hookimpl
+def affecta_attributes(config):
+    section = config.attributes.get("humidity")
+    if section is None or "port" not in section.settings:
+        raise SettingsError("humidity", "setting 'port' is required")
+    return []
+"""
+
+
+def test_a_plugin_needing_a_setting_the_config_lacks_is_listed_with_what_to_add(
+    site, capsys, monkeypatch
+):
+    """A SettingsError while the config has no [attributes.NAME.settings] was a config error:
+    `affecta plugins` exited 2 listing nothing, for a section nobody wrote."""
+    from app.cli import main
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site("affecta-humidity", "affecta_humidity_port", NEEDS_A_PORT, entry="humidity")
+    assert main(["plugins"]) == 1  # (as for any plugin with errors)
+    out = capsys.readouterr().out
+    assert "time_of_drive: unit s" in out and "audio_level: unit dBFS" in out
+    assert (
+        "humidity 1.2.3 (affecta-humidity: affecta_humidity_port)\n"
+        "  error: attributes.humidity.settings: setting 'port' is required; the config "
+        "(<defaults>) has no settings for it: add an [attributes.humidity.settings] table with "
+        "what the plugin needs\n"
+    ) in out
+
+
+def test_doctor_says_to_add_the_settings_table_not_to_fix_a_section_nobody_wrote(site, monkeypatch):
+    from app import doctor
+    from app.config import Config
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site("affecta-humidity", "affecta_humidity_doc", NEEDS_A_PORT, entry="humidity")
+    check = doctor.check_plugins(Config())
+    assert not check.ok
+    assert "humidity (affecta-humidity): attributes.humidity.settings: setting 'port' is " in (
+        check.detail
+    )
+    assert "add an [attributes.humidity.settings] table" in check.detail
+    assert "fix or remove that [attributes.NAME] section" not in check.line()
+
+
+def test_a_plugin_needing_a_setting_the_config_lacks_leaves_the_others_measured():
+    from app.sampling import SettingsError
+
+    class NeedsAPort:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise SettingsError("humidity", "setting 'port' is required")
+
+    weighted = config_from_dict({"attributes": {"humidity": {"weight": 2.0}}})
+    plugins = load_plugins(weighted, extra=[("humidity", NeedsAPort())])
+    assert set(plugins.attributes) == {"time_of_drive", "audio_level", "room_colour"}
+    (error,) = next(p for p in plugins.plugins if p.name == "humidity").errors
+    assert error.endswith(
+        f"the config ({weighted.source}) has no settings for it: add an "
+        "[attributes.humidity.settings] table with what the plugin needs"
+    )
+    assert plugins.unclaimed_sections == ("humidity",)  # (kept aside: a broken plugin's)
