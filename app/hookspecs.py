@@ -55,13 +55,15 @@ def affecta_attributes(config: Config) -> Sequence[Sampler]:  # type: ignore[emp
     """Return the attribute samplers this plugin offers (a list, may be empty).
 
     ``config`` is the effective :class:`app.config.Config`. A plugin's own settings are
-    ``config.attributes[NAME].settings`` (the TOML table ``[attributes.NAME.settings]``, passed
-    on unchecked: check them, and raise :class:`app.sampling.SettingsError` to refuse one, a bad
-    value as much as an unknown key, which the app then says as a config error; any other
-    exception counts the plugin as broken); enabling, weights and bounds from the config are
-    applied by the app, so a plugin need not look at them. Called once when plugins are
-    loaded; each returned sampler is reused for every sample, so keep per-sample state in
-    ``start``. Return ``[]`` to offer nothing (``None`` is taken for a forgotten return and
-    reported). An attribute ``name`` two plugins both offer is measured by neither, unless one
-    of them is a built-in, which keeps its name.
+    ``config.attributes[NAME].settings`` (the TOML table ``[attributes.NAME.settings]``),
+    passed on unchecked: check them, and raise :class:`app.sampling.SettingsError` to refuse
+    one, a bad value as much as an unknown key, which the app then says as a config error. A
+    required setting missing while the config has no settings for the plugin at all is no typo
+    to point at: the plugin is then listed with that error, as a broken one. Any other
+    exception (anything but a ``KeyboardInterrupt``) counts the plugin as broken. Enabling,
+    weights and bounds from the config are applied by the app, so a plugin need not look at
+    them. Called once when plugins are loaded; each returned sampler is reused for every
+    sample, so keep per-sample state in ``start``. Return ``[]`` to offer nothing (``None`` is
+    taken for a forgotten return and reported). An attribute ``name`` two plugins both offer is
+    measured by neither, unless one of them is a built-in, which keeps its name.
     """

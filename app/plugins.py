@@ -12,14 +12,16 @@ All three are registered the same way: the module (or object) goes to
 Built-ins are not wired in by any other path, so they exercise exactly what an external plugin
 does.
 
-A broken plugin never stops the app: an import error, a hook that raises or returns the wrong
-thing, a sampler that breaks the protocol, a plugin or attribute name that is already taken,
-each is logged with the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta
-plugins`` shows it) and that plugin (or sampler) is left out. Only a *configuration* naming an
-attribute no plugin provides is an error, a :class:`~app.config.ConfigError` at
-``attributes.NAME`` that lists the attributes there are. While some plugin has errors, such a
-section may be the broken plugin's: it is kept aside (:attr:`Plugins.unclaimed_sections`) and
-accepted only for an attribute a stored map has, which a run then has missing
+A broken plugin never stops the app: an import error, a hook that raises (anything but a
+Ctrl-C or SIGTERM, :func:`app.sampling.is_interrupt`) or returns the wrong thing, a hook
+refusing its settings while the config gives none (a required one missing), a sampler that
+breaks the protocol, a plugin or attribute name that is already taken, each is logged with
+the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta plugins`` shows it) and
+that plugin (or sampler) is left out. Only a *configuration* naming an attribute no plugin
+provides is an error, a :class:`~app.config.ConfigError` at ``attributes.NAME`` that lists the
+attributes there are. While some plugin has errors, such a section may be the broken plugin's:
+it is kept aside (:attr:`Plugins.unclaimed_sections`) and accepted only for an attribute a
+stored map has, which a run then has missing
 (:func:`app.map_attributes.with_unavailable_stand_ins`), so a broken plugin does not lock a
 robot out of what it learned.
 """
@@ -280,7 +282,9 @@ def _import_entry_point(ep: metadata.EntryPoint) -> tuple[Any, str | None]:
 
 def _raised(exc: BaseException, module: str | None = None) -> str:
     """``Type: message (at file:line)``: the line of the plugin's own code that raised, so its
-    author need not rerun with ``-vv`` (which logs the whole traceback) to find it.
+    author need not rerun with ``-vv`` (which logs the whole traceback) to find it. The message
+    is :func:`~app.sampling.describe_exception`'s: bounded, and said even when its ``__str__``
+    raises.
 
     That is the innermost frame in the plugin's package (``module``'s top level), not in a
     library it called (``json.loads`` of a bad file raises in json's decoder); without one,

@@ -44,9 +44,12 @@ farthest two readings (opposite angles) are exactly as far apart as a scalar att
 and 1.
 
 **Faults stay inside the plugin**: :class:`SampleRun` calls every sampler method through a
-guard. A sampler that raises, returns NaN, inf or a wrong type, or runs past its budget is
-logged with its plugin's name, is cancelled, and its attribute is missing (NaN) in that sample;
-the others are measured as usual.
+guard. A sampler that raises (anything but a Ctrl-C or SIGTERM: :func:`is_interrupt`), returns
+NaN, inf or a wrong type, or runs past its budget is logged with its plugin's name, is
+cancelled, and its attribute is missing (NaN) in that sample; the others are measured as usual.
+What the log says of a plugin's exception or reading is bounded (:func:`describe_exception`,
+:func:`short_repr`): a message megabytes long, or one whose ``__str__`` raises, is the plugin's
+fault too, and must neither flood the log nor crash the app.
 """
 
 from __future__ import annotations
