@@ -12,14 +12,16 @@ All three are registered the same way: the module (or object) goes to
 Built-ins are not wired in by any other path, so they exercise exactly what an external plugin
 does.
 
-A broken plugin never stops the app: an import error, a hook that raises or returns the wrong
-thing, a sampler that breaks the protocol, a plugin or attribute name that is already taken,
-each is logged with the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta
-plugins`` shows it) and that plugin (or sampler) is left out. Only a *configuration* naming an
-attribute no plugin provides is an error, a :class:`~app.config.ConfigError` at
-``attributes.NAME`` that lists the attributes there are. While some plugin has errors, such a
-section may be the broken plugin's: it is kept aside (:attr:`Plugins.unclaimed_sections`) and
-accepted only for an attribute a stored map has, which a run then has missing
+A broken plugin never stops the app: an import error, a hook that raises (anything but a
+Ctrl-C or SIGTERM, :func:`app.sampling.is_interrupt`) or returns the wrong thing, a hook
+refusing its settings while the config gives none (a required one missing), a sampler that
+breaks the protocol, a plugin or attribute name that is already taken, each is logged with
+the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta plugins`` shows it) and
+that plugin (or sampler) is left out. Only a *configuration* naming an attribute no plugin
+provides is an error, a :class:`~app.config.ConfigError` at ``attributes.NAME`` that lists the
+attributes there are. While some plugin has errors, such a section may be the broken plugin's:
+it is kept aside (:attr:`Plugins.unclaimed_sections`) and accepted only for an attribute a
+stored map has, which a run then has missing
 (:func:`app.map_attributes.with_unavailable_stand_ins`), so a broken plugin does not lock a
 robot out of what it learned.
 """
@@ -49,9 +51,13 @@ from app.sampling import (
     SettingsError,
     check_sampler,
     check_weight,
+    describe_exception,
+    exception_text,
     expand_bounds,
+    is_interrupt,
     map_dimensions,
     map_weights,
+    short_repr,
 )
 
 log = logging.getLogger(__name__)
@@ -196,7 +202,9 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
         c = _Candidate(name, __version__, BUILTIN_SOURCE, module)
         try:
             c.obj = importlib.import_module(module)
-        except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
+        except BaseException as exc:  # (a sys.exit() on import must not end the app either)
+            if is_interrupt(exc):  # (Ctrl-C, SIGTERM: a hung import must stay interruptible)
+                raise
             log.debug("plugin %s: importing %s failed", name, module, exc_info=True)
             c.error = f"cannot import {module}: {_raised(exc, module)}"
         out.append(c)
@@ -265,14 +273,18 @@ def _import_entry_point(ep: metadata.EntryPoint) -> tuple[Any, str | None]:
     try:
         with _loading(f"plugin {ep.name} ({_distribution_name(ep)}): importing {ep.value}"):
             return ep.load(), None
-    except (Exception, SystemExit) as exc:  # (a sys.exit() on import must not end the app)
+    except BaseException as exc:  # (a sys.exit() on import must not end the app either)
+        if is_interrupt(exc):  # (Ctrl-C, SIGTERM: a hung import must stay interruptible)
+            raise
         log.debug("plugin %s: importing %s failed", ep.name, ep.value, exc_info=True)
         return None, f"cannot import {ep.value}: {_raised(exc, ep.module)}"
 
 
 def _raised(exc: BaseException, module: str | None = None) -> str:
     """``Type: message (at file:line)``: the line of the plugin's own code that raised, so its
-    author need not rerun with ``-vv`` (which logs the whole traceback) to find it.
+    author need not rerun with ``-vv`` (which logs the whole traceback) to find it. The message
+    is :func:`~app.sampling.describe_exception`'s: bounded, and said even when its ``__str__``
+    raises.
 
     That is the innermost frame in the plugin's package (``module``'s top level), not in a
     library it called (``json.loads`` of a bad file raises in json's decoder); without one,
@@ -282,7 +294,7 @@ def _raised(exc: BaseException, module: str | None = None) -> str:
     ours = [f for f in frames if module and _in_package(f.filename, module)]
     frame = ours[-1] if ours else frames[-1] if frames else None
     where = f" (at {frame.filename}:{frame.lineno})" if frame is not None else ""
-    return f"{type(exc).__name__}: {exc}{where}"
+    return f"{describe_exception(exc)}{where}"
 
 
 def _in_package(filename: str, module: str) -> bool:
@@ -317,7 +329,8 @@ def load_plugins(
     naming an attribute no loaded plugin provides, unless some plugin has errors or
     ``keep_unknown_sections`` (a caller with a stored map at hand: then such sections are
     :attr:`Plugins.unclaimed_sections`, for :meth:`Plugins.check_sections`), and for a
-    section whose own values are wrong (bounds, a plugin's settings it refuses).
+    section whose own values are wrong (bounds, settings the config gives that their plugin
+    refuses).
     """
     config = config if config is not None else Config()
     if autoload is None:
@@ -349,8 +362,9 @@ def _loading(what: str) -> Iterator[None]:
     hook waiting on a device, a lock, the network): otherwise nothing tells which plugin."""
     try:
         yield
-    except KeyboardInterrupt:
-        log.error("interrupted while loading %s; is it stuck? (-vv logs each step)", what)
+    except BaseException as exc:
+        if is_interrupt(exc):  # (Ctrl-C, or SIGTERM while a command starts)
+            log.error("interrupted while loading %s; is it stuck? (-vv logs each step)", what)
         raise
 
 
@@ -381,8 +395,10 @@ def _register(
         )
     try:
         pm.register(c.obj, name=c.name)
-    except Exception as exc:  # pluggy's validation: unknown arguments, registered twice, ...
-        return _refuse(c, f"cannot register: {type(exc).__name__}: {exc}")
+    except BaseException as exc:  # pluggy's validation (unknown arguments, ...), or the
+        if is_interrupt(exc):  # plugin's own attribute raising as pluggy reads it
+            raise
+        return _refuse(c, f"cannot register: {describe_exception(exc)}")
 
     errors: list[str] = _hook_problems(pm, c)
     accepted: list[Attribute] = []
@@ -394,9 +410,11 @@ def _register(
         try:
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
         except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
-            where = f"attributes.{exc.attribute}.settings"
-            raise ConfigError(config.source, where, f"plugin {c.name}: {exc}") from None
-        except (Exception, SystemExit) as exc:  # (a hook's sys.exit() is its error too)
+            errors.append(_settings_refused(c, exc, config))
+            continue
+        except BaseException as exc:  # (a hook's sys.exit(), a CancelledError: its error too)
+            if is_interrupt(exc):
+                raise
             log.debug("plugin %s: affecta_attributes() raised", c.name, exc_info=True)
             home = getattr(impl.function, "__module__", None) or c.module
             errors.append(f"affecta_attributes() raised {_raised(exc, home)}")
@@ -408,9 +426,18 @@ def _register(
             )
             continue
         if isinstance(result, str | bytes) or not isinstance(result, Sequence | set | frozenset):
-            errors.append(f"affecta_attributes() must return a list of samplers, got {result!r}")
+            errors.append(
+                f"affecta_attributes() must return a list of samplers, got {short_repr(result)}"
+            )
             continue
-        for sampler in result:
+        try:
+            samplers = list(result)  # (a sequence of its own making runs its code)
+        except BaseException as exc:
+            if is_interrupt(exc):
+                raise
+            errors.append(f"reading what affecta_attributes() returned raised {_raised(exc)}")
+            continue
+        for sampler in samplers:
             try:
                 attribute = _resolve(sampler, c.name, config, builtin=c.source == BUILTIN_SOURCE)
             except ConfigError:
@@ -418,9 +445,11 @@ def _register(
             except SamplerError as exc:
                 errors.append(f"sampler refused: {exc}")
                 continue
-            except Exception as exc:  # a property that raises, a declaration of a wrong type
+            except BaseException as exc:  # a property that raises, a declaration of a wrong type
+                if is_interrupt(exc):
+                    raise
                 errors.append(
-                    f"sampler refused: reading its declarations raised {type(exc).__name__}: {exc}"
+                    f"sampler refused: reading its declarations raised {describe_exception(exc)}"
                 )
                 continue
             if attribute.name in taken and taken[attribute.name].plugin == c.name:
@@ -448,6 +477,29 @@ def _register(
         c.module,
         attributes=tuple(sorted(accepted, key=lambda a: a.name)),
         errors=tuple(errors),
+    )
+
+
+def _settings_refused(c: _Candidate, exc: SettingsError, config: Config) -> str:
+    """What the plugin's refusal of its settings is: a ConfigError at
+    ``attributes.NAME.settings`` when the config gives settings there (a typo, a bad value:
+    the user's to fix, said where it is, never a missing attribute), else the plugin's error.
+
+    Without any settings of its own in the config, a plugin that needs some (a required
+    setting: a port, a calibration file) is not yet set up rather than the config wrong: a
+    config error there would make ``affecta plugins`` list nothing and have ``affecta
+    doctor`` ask to fix a section nobody wrote. So it is listed like a broken plugin (its
+    attributes left out), and its error says which table to add.
+    """
+    name = exc.attribute
+    where = f"attributes.{name}.settings"
+    message = exception_text(exc)
+    section = config.attributes.get(name) if isinstance(name, str) else None
+    if section is not None and section.settings:
+        raise ConfigError(config.source, where, f"plugin {c.name}: {message}") from None
+    return (
+        f"{where}: {message}; the config ({config.source}) has no settings for it: add an "
+        f"[{where}] table with what the plugin needs"
     )
 
 

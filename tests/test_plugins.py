@@ -400,8 +400,9 @@ def test_a_plugin_refusing_its_settings_is_a_config_error_and_built_ins_take_non
         def affecta_attributes(self, config):
             raise SettingsError("size", "unknown setting(s) ['frame']")
 
+    given = config_from_dict({"attributes": {"size": {"settings": {"frame": 5}}}})
     with pytest.raises(ConfigError, match=r"attributes\.size\.settings: plugin picky: unknown"):
-        load_plugins(autoload=False, builtins=(), extra=[("picky", Picky())])
+        load_plugins(given, autoload=False, builtins=(), extra=[("picky", Picky())])
     typo = config_from_dict({"attributes": {"audio_level": {"settings": {"window": 2}}}})
     with pytest.raises(ConfigError, match=r"audio_level\.settings: the built-in audio_level has"):
         load_plugins(typo, autoload=False)
@@ -512,3 +513,222 @@ def test_an_interrupted_load_names_what_was_being_loaded(caplog):
     with pytest.raises(KeyboardInterrupt):
         load_plugins(autoload=False, builtins=(), extra=[("hangs", Hangs())])
     assert "interrupted while loading plugin hangs (code)" in caplog.text
+
+
+# ---------------------------------------------------------------- a plugin's odd exceptions
+
+SENSOR_ERROR = """
+class SensorError(Exception):
+    def __init__(self, code):
+        super().__init__()
+        self.cod = code
+
+    def __str__(self):
+        return f"sensor error {self.code}"  # (reads what __init__ never set)
+"""
+
+
+def test_a_hook_exception_whose_str_raises_is_the_plugins_error_not_a_crash(
+    site, capsys, monkeypatch
+):
+    from app.cli import main
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site(
+        "affecta-odd",
+        "affecta_odd",
+        SENSOR_ERROR
+        + "from app import hookimpl\n\n"
+        + "@hookimpl\ndef affecta_attributes(config):\n    raise SensorError(3)\n",
+    )
+    assert main(["plugins"]) == 1  # (listed with its error, as any broken plugin)
+    out = capsys.readouterr().out
+    assert "time_of_drive: unit s" in out  # the others are listed
+    assert "  error: affecta_attributes() raised SensorError: SensorError() (its __str__ " in out
+    assert "affecta_odd.py:" in out  # (and where it raised)
+
+
+def test_an_import_exception_whose_str_raises_refuses_the_plugin(site):
+    site("affecta-odd-import", "affecta_odd_import", SENSOR_ERROR + "raise SensorError(3)\n")
+    plugins = load_plugins(autoload=True)
+    (info,) = only_external(plugins)
+    assert not info.loaded and "import affecta_odd_import: SensorError: " in info.errors[0]
+    assert "time_of_drive" in plugins.attributes
+
+
+@pytest.mark.parametrize(
+    "raise_it", ["import asyncio\nraise asyncio.CancelledError()", "raise GeneratorExit"]
+)
+def test_an_import_raising_a_base_exception_refuses_the_plugin_not_the_app(site, raise_it):
+    module = f"affecta_base_{len(raise_it)}"  # (one module name per case: sys.modules keeps it)
+    site("affecta-base", module, raise_it + "\n")
+    plugins = load_plugins(autoload=True)
+    (info,) = only_external(plugins)
+    assert not info.loaded and info.errors[0].startswith(f"cannot import {module}: ")
+    assert info.errors[0].split(": ")[1].split(" ")[0] in ("CancelledError", "GeneratorExit")
+    assert "time_of_drive" in plugins.attributes  # the built-ins are measured
+
+
+def test_a_built_in_raising_a_base_exception_on_import_is_refused(tmp_path, monkeypatch):
+    (tmp_path / "cancelled_on_import.py").write_text(
+        "import asyncio\nraise asyncio.CancelledError\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    plugins = load_plugins(autoload=False, builtins=(("cancelled", "cancelled_on_import"),))
+    (info,) = plugins.plugins
+    assert not info.loaded and "CancelledError" in info.errors[0]
+
+
+def test_a_hook_or_a_declaration_raising_a_base_exception_is_the_plugins_error():
+    import asyncio
+
+    class Cancelled:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise asyncio.CancelledError
+
+    class Declares:
+        unit = "u"
+        bounds = (0.0, 1.0)
+        weight = 1.0
+
+        @property
+        def name(self):
+            raise GeneratorExit
+
+    class OffersIt:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return [Declares()]
+
+    plugins = load_plugins(
+        autoload=False, builtins=(), extra=[("cancelled", Cancelled()), ("declares", OffersIt())]
+    )
+    errors = {p.name: p.errors for p in plugins.plugins}
+    assert errors["cancelled"][0].startswith("affecta_attributes() raised CancelledError (at ")
+    assert errors["declares"] == ("sampler refused: reading its declarations raised GeneratorExit",)
+
+
+def test_sigterm_while_a_plugin_loads_at_start_still_stops_the_command(caplog):
+    """While a command starts, SIGTERM raises SystemExit (StartupSignals) in whatever runs: a
+    plugin's hook that waits must pass it on, not have it taken for the plugin's sys.exit()
+    (the command then went on as if nothing had been asked)."""
+    import os
+    import signal
+    import time
+
+    from app.commands._common import StartupSignals
+
+    class Waits:
+        @hookimpl
+        def affecta_attributes(self, config):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(60)  # (on a device that never answers; the signal breaks in)
+
+    with StartupSignals(), pytest.raises(SystemExit) as stopped:
+        load_plugins(autoload=False, builtins=(), extra=[("waits", Waits())])
+    assert stopped.value.code == 128 + signal.SIGTERM
+    assert "interrupted while loading plugin waits (code)" in caplog.text
+
+
+def test_a_plugins_own_sys_exit_while_startup_signals_are_on_is_still_its_error():
+    class Quits:
+        @hookimpl
+        def affecta_attributes(self, config):
+            sys.exit(143)
+
+    from app.commands._common import StartupSignals
+
+    with StartupSignals():
+        plugins = load_plugins(autoload=False, builtins=(), extra=[("quits", Quits())])
+    assert plugins.plugins[0].errors[0].startswith("affecta_attributes() raised SystemExit: 143")
+
+
+def test_a_huge_exception_message_at_load_is_listed_bounded(site, caplog):
+    site("affecta-loud", "affecta_loud", 'raise RuntimeError("x" * 10_000_000)\n')
+    plugins = load_plugins(autoload=True, builtins=())
+    (info,) = plugins.plugins
+    assert info.errors[0].startswith("cannot import affecta_loud: RuntimeError: xxx")
+    assert "... (10000000 characters) (at " in info.errors[0] and len(info.errors[0]) < 1000
+    assert max(len(r.getMessage()) for r in caplog.records) < 1000
+
+
+def test_a_wrong_return_is_said_in_bounded_length():
+    class ReturnsAString:
+        @hookimpl
+        def affecta_attributes(self, config):
+            return "x" * 10_000_000
+
+    plugins = load_plugins(autoload=False, builtins=(), extra=[("odd", ReturnsAString())])
+    (error,) = plugins.plugins[0].errors
+    assert error.startswith("affecta_attributes() must return a list of samplers, got 'xxx")
+    assert len(error) < 1000
+
+
+# ---------------------------------------------------------------- a plugin not set up yet
+
+NEEDS_A_PORT = """
+from app import hookimpl
+from app.sampling import SettingsError
+
+@hookimpl
+def affecta_attributes(config):
+    section = config.attributes.get("humidity")
+    if section is None or "port" not in section.settings:
+        raise SettingsError("humidity", "setting 'port' is required")
+    return []
+"""
+
+
+def test_a_plugin_needing_a_setting_the_config_lacks_is_listed_with_what_to_add(
+    site, capsys, monkeypatch
+):
+    """A SettingsError while the config has no [attributes.NAME.settings] was a config error:
+    `affecta plugins` exited 2 listing nothing, for a section nobody wrote."""
+    from app.cli import main
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site("affecta-humidity", "affecta_humidity_port", NEEDS_A_PORT, entry="humidity")
+    assert main(["plugins"]) == 1  # (as for any plugin with errors)
+    out = capsys.readouterr().out
+    assert "time_of_drive: unit s" in out and "audio_level: unit dBFS" in out
+    assert (
+        "humidity 1.2.3 (affecta-humidity: affecta_humidity_port)\n"
+        "  error: attributes.humidity.settings: setting 'port' is required; the config "
+        "(<defaults>) has no settings for it: add an [attributes.humidity.settings] table with "
+        "what the plugin needs\n"
+    ) in out
+
+
+def test_doctor_says_to_add_the_settings_table_not_to_fix_a_section_nobody_wrote(site, monkeypatch):
+    from app import doctor
+    from app.config import Config
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site("affecta-humidity", "affecta_humidity_doc", NEEDS_A_PORT, entry="humidity")
+    check = doctor.check_plugins(Config())
+    assert not check.ok
+    assert "humidity (affecta-humidity): attributes.humidity.settings: setting 'port' is " in (
+        check.detail
+    )
+    assert "add an [attributes.humidity.settings] table" in check.detail
+    assert "fix or remove that [attributes.NAME] section" not in check.line()
+
+
+def test_a_plugin_needing_a_setting_the_config_lacks_leaves_the_others_measured():
+    from app.sampling import SettingsError
+
+    class NeedsAPort:
+        @hookimpl
+        def affecta_attributes(self, config):
+            raise SettingsError("humidity", "setting 'port' is required")
+
+    weighted = config_from_dict({"attributes": {"humidity": {"weight": 2.0}}})
+    plugins = load_plugins(weighted, extra=[("humidity", NeedsAPort())])
+    assert set(plugins.attributes) == {"time_of_drive", "audio_level", "room_colour"}
+    (error,) = next(p for p in plugins.plugins if p.name == "humidity").errors
+    assert error.endswith(
+        f"the config ({weighted.source}) has no settings for it: add an "
+        "[attributes.humidity.settings] table with what the plugin needs"
+    )
+    assert plugins.unclaimed_sections == ("humidity",)  # (kept aside: a broken plugin's)

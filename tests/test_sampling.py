@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ import pytest
 from app import hookimpl
 from app.clock import VirtualClock
 from app.plugins import load_plugins
+from app.runtime import StuckTick
 from app.sampling import (
     SampleRun,
     check_reading,
@@ -416,3 +419,174 @@ def test_a_sampler_that_leaves_the_wheels_running_is_stopped_before_the_next(cap
     assert sample.raw == {"careless": 0.5, "still": 0.5}
     assert still.moving and not any(still.moving)  # never measured on a moving robot
     assert "attribute careless left the wheels running" in caplog.text
+
+
+# ---------------------------------------------------------------- a plugin's odd exceptions
+
+
+class SensorError(Exception):
+    """A plugin's exception whose ``__str__`` reads an attribute ``__init__`` never set."""
+
+    def __init__(self, code):
+        super().__init__()
+        self.cod = code
+
+    def __str__(self):
+        return f"sensor error {self.code}"
+
+
+def test_a_sampler_exception_whose_str_raises_is_missing_not_a_crash(caplog):
+    bad = Scripted("bad")
+    bad.poll = lambda: (_ for _ in ()).throw(SensorError(5))
+    sample, _, robot = run(attributes(bad, Scripted("good", 2.0)))
+    assert sample.raw == {"bad": None, "good": 2.0}
+    assert sample.faults["bad"].startswith("poll() raised SensorError: SensorError()")
+    assert "its __str__ raised AttributeError" in sample.faults["bad"]
+    assert "plugin test: attribute bad: poll() raised SensorError" in caplog.text
+    assert robot.base.stops >= 1
+
+
+def _raiser(exc):
+    def method(*args):
+        raise exc
+
+    return method
+
+
+@pytest.mark.parametrize("method", ["start", "poll"])
+@pytest.mark.parametrize("exc", [asyncio.CancelledError(), GeneratorExit()], ids=type)
+def test_a_sampler_raising_a_base_exception_is_missing_not_the_end_of_the_app(method, exc, caplog):
+    """asyncio.CancelledError (a plugin's event loop) is no Exception, and used to end the app."""
+    bad = Scripted("bad")
+    setattr(bad, method, _raiser(exc))
+    sample, _, robot = run(attributes(bad, Scripted("good", 2.0)))
+    assert sample.raw == {"bad": None, "good": 2.0}
+    assert sample.faults["bad"] == f"{method}() raised {type(exc).__name__}"
+    assert f"plugin test: attribute bad: {method}() raised {type(exc).__name__}" in caplog.text
+    assert robot.base.stops >= 1
+
+
+def test_a_cancel_raising_a_base_exception_is_contained(caplog):
+    bad = Scripted("bad", fail_in="poll")
+    bad.cancel = _raiser(asyncio.CancelledError())
+    sample, _, _ = run(attributes(bad, Scripted("good")))
+    assert sample.raw == {"bad": None, "good": 5.0}
+    assert "cancel() raised CancelledError" in caplog.text
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt(), StuckTick("stuck in a poll")], ids=type)
+def test_a_ctrl_c_or_a_stuck_tick_in_a_sampler_still_stops_the_app(exc):
+    """Ctrl-C and the loop's SIGTERM handler raise through whatever code runs: a sampler's
+    call must pass them on, or a hung plugin could not be interrupted."""
+    bad = Scripted("bad")
+    bad.poll = _raiser(exc)
+    with pytest.raises(type(exc)):
+        run(attributes(bad, Scripted("good")))
+
+
+# ---------------------------------------------------------------- huge readings and messages
+
+#: Generous: a log line about a plugin is a few hundred characters, never megabytes.
+LINE_LIMIT = 1000
+
+
+def longest_line(caplog):
+    return max(len(r.getMessage()) for r in caplog.records)
+
+
+@pytest.mark.parametrize(
+    ("value", "dimensions", "says"),
+    [
+        ([0.5] * 5_000_000, (), "returned [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, ...] (list)"),
+        (tuple([0.5] * 5_000_000), ("a", "b"), "expected a tuple of 2 numbers"),
+        ("x" * 10_000_000, (), "expected a number"),
+        (10**5000, (), "returned <an int of 16610 bits>, too large for a number"),
+    ],
+    ids=["list", "tuple", "str", "int"],
+)
+def test_a_huge_reading_is_missing_and_logged_in_a_line_of_bounded_length(
+    value, dimensions, says, caplog
+):
+    bounds = (0.0, 1.0)
+    bad = Scripted("bad", value, ticks=1, dimensions=dimensions, bounds=bounds)
+    sample, _, _ = run(attributes(bad, Scripted("good", 2.0)))
+    assert sample.raw["good"] == 2.0 and all(
+        sample.raw[d] is None for d in sample.raw if d != "good"
+    )
+    assert says in sample.faults["bad"] and len(sample.faults["bad"]) < LINE_LIMIT
+    assert says in caplog.text and longest_line(caplog) < LINE_LIMIT
+
+
+class Counted:
+    """A list item that counts how often it is repr'd."""
+
+    reprs = 0
+
+    def __repr__(self):
+        Counted.reprs += 1
+        return "Counted()"
+
+
+def test_saying_a_wrong_reading_reprs_a_few_of_its_items_not_all():
+    """Bounding a five-million-item reading's repr after making it still writes 25 MB each
+    sample (and the time is blamed on the plugin's poll): only the items shown are repr'd."""
+    (attr,) = attributes(Scripted("a"))
+    Counted.reprs = 0
+    with pytest.raises(ValueError, match=r"returned \[Counted\(\), Counted\(\), .*\.\.\. \(list\)"):
+        check_reading(attr, [Counted() for _ in range(10_000)])
+    assert Counted.reprs < 20
+
+
+def test_a_huge_exception_message_is_logged_bounded_once_and_in_the_fault(caplog):
+    bad = Scripted("bad")
+    bad.poll = _raiser(RuntimeError("x" * 10_000_000))
+    sample, _, _ = run(attributes(bad, Scripted("good")))
+    fault = sample.faults["bad"]
+    assert fault.startswith("poll() raised RuntimeError: xxx") and len(fault) < LINE_LIMIT
+    assert fault.endswith("... (10000000 characters)")  # (cut, and says so)
+    assert longest_line(caplog) < LINE_LIMIT
+
+
+def test_measure_says_what_is_missing_in_a_line_of_bounded_length(caplog):
+    """The tree's Measure context logs each missing attribute with its reason: once more the
+    plugin's message, which must not be written out in full there either."""
+    from py_trees.common import Status
+
+    from behaviors.common import init_blackboard
+    from behaviors.measure import MeasureContext
+
+    init_blackboard()
+    bad = Scripted("bad", ticks=1)
+    bad.poll = _raiser(RuntimeError("x" * 10_000_000))
+    step = MeasureContext()
+    step.services = SimpleNamespace(
+        attributes=attributes(bad, Scripted("good", ticks=1)), robot=Robot(), clock=VirtualClock()
+    )
+    with caplog.at_level(logging.INFO):
+        for _ in range(10):
+            step.tick_once()
+            if step.status != Status.RUNNING:
+                break
+    assert step.status == Status.SUCCESS  # measured what it could: good
+    (line,) = [r.getMessage() for r in caplog.records if r.getMessage().startswith("measure:")]
+    assert line.startswith("measure: missing bad (poll() raised RuntimeError: xxx")
+    assert len(line) < LINE_LIMIT
+    assert longest_line(caplog) < LINE_LIMIT
+
+
+# ---------------------------------------------------------------- names
+
+
+@pytest.mark.parametrize(
+    ("name", "dimensions"),
+    [("light\n", ()), ("hue", ("cos\n", "sin"))],
+    ids=["sampler", "dimension"],
+)
+def test_a_name_ending_in_a_newline_is_refused(name, dimensions):
+    """``$`` matches before a trailing newline: 'light\\n' passed for snake_case, and became a
+    config section nobody can write and a map dimension with a newline in it."""
+    plugin = Plugin(Scripted(name, dimensions=dimensions, bounds=(-1.0, 1.0)))
+    plugins = load_plugins(builtins=(), autoload=False, extra=[("test", plugin)])
+    (info,) = plugins.plugins
+    assert plugins.attributes == {}
+    assert len(info.errors) == 1 and "must be snake_case" in info.errors[0], info.errors
