@@ -58,7 +58,6 @@ import logging
 import math
 import re
 import reprlib
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -67,6 +66,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.clock import Clock
+from app.stopping import StartupStop
 
 log = logging.getLogger(__name__)
 
@@ -122,26 +122,12 @@ def is_interrupt(exc: BaseException) -> bool:
     A stop arrives as an exception raised from a signal handler in whatever code is running,
     a plugin's as much as the app's: Ctrl-C and the loop's SIGINT/SIGTERM handler raise
     :class:`KeyboardInterrupt` (:class:`app.runtime.StuckTick` for a tick stuck in a plugin),
-    and while a command starts (the plugins loading) SIGTERM raises :class:`SystemExit` from
-    :class:`app.commands._common.StartupSignals`. Anything else, ``asyncio.CancelledError``,
-    ``GeneratorExit``, a plugin's own ``sys.exit()``, is the plugin's failure: a plugin must not
-    be able to end the app, and a user must always be able to.
+    and while a command starts (the plugins loading) SIGTERM raises
+    :class:`~app.stopping.StartupStop`. Anything else, ``asyncio.CancelledError``,
+    ``GeneratorExit``, a plugin's own ``sys.exit()``, is the plugin's failure: a plugin must
+    not be able to end the app, and a user must always be able to.
     """
-    if isinstance(exc, KeyboardInterrupt):
-        return True
-    return isinstance(exc, SystemExit) and _raised_by_startup_signal(exc)
-
-
-def _raised_by_startup_signal(exc: SystemExit) -> bool:
-    """Whether the innermost frame of ``exc`` is StartupSignals' SIGTERM handler (a
-    ``sys.exit()`` in a plugin raises in the plugin's frame instead)."""
-    common = sys.modules.get("app.commands._common")  # (not imported: no handler installed)
-    handler = getattr(getattr(common, "StartupSignals", None), "_raise", None)
-    code = getattr(handler, "__code__", None)
-    tb = exc.__traceback__
-    while tb is not None and tb.tb_next is not None:
-        tb = tb.tb_next
-    return code is not None and tb is not None and tb.tb_frame.f_code is code
+    return isinstance(exc, KeyboardInterrupt | StartupStop)
 
 
 def exception_text(exc: BaseException, limit: int = TEXT_LIMIT) -> str:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from app.config import Config, load_config
+from app.stopping import StartupStop
 
 if TYPE_CHECKING:
     from app.learning import Strategy
@@ -172,7 +173,7 @@ class StartupSignals:
         # once: a second signal must not cut short the clean-up this one starts
         signal.signal(signal.SIGTERM, self._wait)
         log.warning("signal %d while starting: stopping the robot and closing the store", signo)
-        raise SystemExit(128 + signo)
+        raise StartupStop(128 + signo)
 
     @staticmethod
     def _wait(signo: int, frame: Any) -> None:
