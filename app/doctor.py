@@ -647,7 +647,7 @@ def check_trees(config: Config) -> Check:
 def check_plugins(config: Config) -> Check:
     """Every attribute plugin loads, and the config's ``[attributes.NAME]`` sections match."""
     from app.config import ConfigError
-    from app.plugins import load_plugins
+    from app.plugins import SETTINGS_MISSING, load_plugins
 
     name = "plugins"
     try:  # (a section no plugin claims is the stored map check's to judge: it may be fine)
@@ -658,11 +658,17 @@ def check_plugins(config: Config) -> Check:
     enabled = ", ".join(a.name for a in plugins.enabled) or "none"
     if broken:
         problems = "; ".join(f"{p.name} ({p.source}): {' / '.join(p.errors)}" for p in broken)
+        unset = any(SETTINGS_MISSING in e for p in broken for e in p.errors)
         return Check(
             name,
             False,
             f"{len(broken)} of {len(plugins.plugins)} plugin(s) with errors: {problems}",
-            "reinstall or upgrade the plugin (pip install -U NAME in the venv), or uninstall "
+            (
+                "add the settings table the error names (the plugin's docs say what it needs); "
+                if unset
+                else ""
+            )
+            + "reinstall or upgrade the plugin (pip install -U NAME in the venv), or uninstall "
             "it; `affecta plugins` shows the details",
         )
     return Check(

@@ -480,6 +480,10 @@ def _register(
     )
 
 
+#: Said in a plugin's error when it refused to start without settings the config does not give.
+SETTINGS_MISSING = "has no settings for it"
+
+
 def _settings_refused(c: _Candidate, exc: SettingsError, config: Config) -> str:
     """What the plugin's refusal of its settings is: a ConfigError at
     ``attributes.NAME.settings`` when the config gives settings there (a typo, a bad value:
@@ -498,7 +502,7 @@ def _settings_refused(c: _Candidate, exc: SettingsError, config: Config) -> str:
     if section is not None and section.settings:
         raise ConfigError(config.source, where, f"plugin {c.name}: {message}") from None
     return (
-        f"{where}: {message}; the config ({config.source}) has no settings for it: add an "
+        f"{where}: {message}; the config ({config.source}) {SETTINGS_MISSING}: add an "
         f"[{where}] table with what the plugin needs"
     )
 

@@ -713,6 +713,7 @@ def test_doctor_says_to_add_the_settings_table_not_to_fix_a_section_nobody_wrote
     )
     assert "add an [attributes.humidity.settings] table" in check.detail
     assert "fix or remove that [attributes.NAME] section" not in check.line()
+    assert check.fix.startswith("add the settings table the error names")
 
 
 def test_a_plugin_needing_a_setting_the_config_lacks_leaves_the_others_measured():
