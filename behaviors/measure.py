@@ -27,6 +27,11 @@ log = logging.getLogger(__name__)
 #: A sampler poll slower than this (wall seconds) is remembered (``last_poll``): what a slow
 #: tick is blamed on.
 SLOW_POLL_S = 0.05
+#: A poll longer than this share of the tick period is warned about (the loop cannot keep its
+#: rate, and nothing else, the safety guard included, runs meanwhile), at most once per
+#: :data:`SLOW_POLL_QUIET_S` per sampler: a tick's whole budget is shared by everything in it.
+SLOW_POLL_SHARE = 0.5
+SLOW_POLL_QUIET_S = 60.0
 
 
 def combine(samples: list[Sample]) -> dict[str, Any]:
@@ -61,6 +66,7 @@ class MeasureContext(Step):
         #: (perf_counter at its end, seconds, whose) of the sampler poll that ran last
         self.last_poll: tuple[float, float, str] | None = None
         self._taken: list[Sample] = []
+        self._slow_said: dict[str, float] = {}  # whose slow poll was warned about, when
 
     def on_start(self) -> None:
         s = self.s
@@ -69,6 +75,27 @@ class MeasureContext(Step):
         self._taken = []
         self._run = SampleRun(s.attributes, s.robot, s.clock)
         self.bb.set(BUMPS_HANDLED, True, overwrite=True)
+
+    def _warn_if_slow(self, now: float, seconds: float, whose: str) -> None:
+        """Say a poll that took much of a tick: under the one-second slow tick the runtime
+        reports, a sampler taking 0.9 s a poll had the loop run at 1 Hz instead of 10 without
+        a word. A poll must return at once; a slow device belongs in the sampler's thread."""
+        tick_s = self.s.config.runtime.tick_s
+        said = self._slow_said.get(whose)
+        if seconds <= SLOW_POLL_SHARE * tick_s or (
+            said is not None and now - said < SLOW_POLL_QUIET_S
+        ):
+            return
+        self._slow_said[whose] = now
+        log.warning(
+            "measure: %s took %.2f s in one poll, %.0f%% of the %.2f s tick: the loop cannot "
+            "keep its rate, and nothing else runs meanwhile (a poll must return at once; "
+            "read a slow device in a thread)",
+            whose,
+            seconds,
+            100 * seconds / tick_s,
+            tick_s,
+        )
 
     def on_tick(self) -> Status:
         assert self._run is not None
@@ -82,6 +109,7 @@ class MeasureContext(Step):
             ended = time.perf_counter()
             if ended - began > SLOW_POLL_S:  # (only a slow one is ever asked about)
                 self.last_poll = (ended, ended - began, self._whose() or "a sampler")
+                self._warn_if_slow(ended, ended - began, self.last_poll[2])
         if sample is None:
             return Status.RUNNING
         if sample.faults:

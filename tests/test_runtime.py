@@ -484,6 +484,39 @@ def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
     assert poll >= 0.5
 
 
+def test_a_poll_that_takes_much_of_a_tick_is_warned_about_once_naming_the_plugin(
+    tmp_path, monkeypatch, caplog
+):
+    """A sampler taking 0.25 s a poll (5 polls a sample, under the runtime's one-second slow
+    tick) had the loop run at a quarter of its rate without a word."""
+    from app import runtime
+    from app.config import load_config
+    from app.sim.world import SimWorld
+
+    slow = STUCK_PLUGIN.replace(
+        "    def poll(self):\n        time.sleep(3600)"
+        "  # a blocking call: never returns within a tick",
+        "    def start(self, robot, clock):\n        self.polls = 0\n\n"
+        "    def poll(self):\n        self.polls += 1\n        time.sleep(0.25)\n"
+        "        return 0.5 if self.polls >= 5 else None",
+    )
+    assert "time.sleep(0.25)" in slow
+    config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
+    rt = runtime.Runtime.open(
+        quick_config_over(config), "explore", state_dir=tmp_path / "state", world=SimWorld("2x3")
+    )
+    try:
+        with caplog.at_level("WARNING"):
+            rt.run(until=lambda r: r.counts.measurements >= 2, seconds=600, handle_signals=False)
+    finally:
+        rt.close()
+    said = [r.getMessage() for r in caplog.records if "in one poll" in r.getMessage()]
+    assert len(said) == 1, said  # (ten slow polls, one warning a minute)
+    assert said[0].startswith("measure: plugin stuck's attribute stuck took 0.2")
+    assert f"of the {rt.tick_s:.2f} s tick" in said[0]
+    assert not [r for r in caplog.records if "one tick took" in r.getMessage()]
+
+
 def quick_config_over(config):
     """``config`` with the simulated devices and the quick rounds of the tree-test kit."""
     import dataclasses
