@@ -654,7 +654,7 @@ def check_plugins(config: Config) -> Check:
         plugins = load_plugins(config, keep_unknown_sections=True)
     except ConfigError as exc:
         return Check(name, False, str(exc), "fix or remove that [attributes.NAME] section")
-    broken = [p for p in plugins.plugins if p.errors or not p.loaded]
+    broken = [p for p in plugins.plugins if p.broken]
     enabled = ", ".join(a.name for a in plugins.enabled) or "none"
     if broken:
         problems = "; ".join(f"{p.name} ({p.source}): {' / '.join(p.errors)}" for p in broken)

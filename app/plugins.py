@@ -35,6 +35,7 @@ import importlib.metadata as metadata
 import logging
 import math
 import os
+import re
 import traceback
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -66,6 +67,10 @@ log = logging.getLogger(__name__)
 ENTRY_POINT_GROUP = hookspecs.PROJECT_NAME
 #: Set to ``1`` to load no external plugins (the built-ins still load).
 DISABLE_AUTOLOAD_ENV = "AFFECTA_DISABLE_PLUGIN_AUTOLOAD"
+#: Plugin names (comma- or space-separated) not to import at all, built-in or installed: one
+#: that hangs or crashes at import is set aside without uninstalling it or every other plugin
+#: (pytest's ``-p no:NAME``). A stored map goes on with its attributes missing.
+DISABLE_PLUGINS_ENV = "AFFECTA_DISABLE_PLUGINS"
 #: The built-in plugins: (plugin name, module).
 BUILTIN_PLUGINS: tuple[tuple[str, str], ...] = (
     ("time_of_drive", "plugins.time_of_drive"),
@@ -94,6 +99,14 @@ class PluginInfo:
     errors: tuple[str, ...] = ()
     #: False when the plugin could not be imported or registered at all.
     loaded: bool = True
+    #: True when :data:`DISABLE_PLUGINS_ENV` names it: not imported, and not a fault.
+    disabled: bool = False
+
+    @property
+    def broken(self) -> bool:
+        """Whether something is wrong with it (refused, or a sampler of it); a plugin the
+        user disabled is not."""
+        return (bool(self.errors) or not self.loaded) and not self.disabled
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -102,6 +115,7 @@ class PluginInfo:
             "source": self.source,
             "module": self.module,
             "loaded": self.loaded,
+            "disabled": self.disabled,
             "errors": list(self.errors),
             "attributes": [attribute_json(a) for a in self.attributes],
         }
@@ -147,9 +161,12 @@ class Plugins:
     def _unclaimed(self, name: str) -> str:
         available = ", ".join(sorted(self.attributes)) or "(none)"
         problem = f"no plugin provides an attribute {name!r}; available: {available}"
-        broken = ", ".join(p.name for p in self.plugins if p.errors or not p.loaded)
+        broken = ", ".join(p.name for p in self.plugins if p.broken)
         if broken:
             problem += f" (plugins with errors: {broken}; `affecta plugins` says why)"
+        off = ", ".join(p.name for p in self.plugins if p.disabled)
+        if off:
+            problem += f" (disabled by ${DISABLE_PLUGINS_ENV}: {off})"
         return problem
 
     @property
@@ -169,8 +186,13 @@ class Plugins:
 
     @property
     def failed(self) -> tuple[PluginInfo, ...]:
-        """Plugins that could not be loaded at all."""
-        return tuple(p for p in self.plugins if not p.loaded)
+        """Plugins that could not be loaded at all (not those the user disabled)."""
+        return tuple(p for p in self.plugins if not p.loaded and not p.disabled)
+
+
+def disabled_plugins() -> frozenset[str]:
+    """The plugin names :data:`DISABLE_PLUGINS_ENV` sets aside."""
+    return frozenset(re.split(r"[\s,]+", os.environ.get(DISABLE_PLUGINS_ENV, "").strip())) - {""}
 
 
 def autoload_enabled() -> bool:
@@ -194,12 +216,19 @@ class _Candidate:
     module: str
     obj: Any = None
     error: str | None = None
+    disabled: bool = False
 
 
-def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]:
+def _builtin_candidates(
+    builtins: Sequence[tuple[str, str]], disabled: frozenset[str] = frozenset()
+) -> list[_Candidate]:
     out = []
     for name, module in builtins:
         c = _Candidate(name, __version__, BUILTIN_SOURCE, module)
+        if name in disabled:
+            c.disabled = True
+            out.append(c)
+            continue
         try:
             c.obj = importlib.import_module(module)
         except BaseException as exc:  # (a sys.exit() on import must not end the app either)
@@ -211,9 +240,9 @@ def _builtin_candidates(builtins: Sequence[tuple[str, str]]) -> list[_Candidate]
     return out
 
 
-def _entry_point_candidates() -> list[_Candidate]:
-    """Every ``affecta`` entry point, imported; a plugin name two distributions claim is
-    refused for both, unimported (see :func:`_claimed_twice`)."""
+def _entry_point_candidates(disabled: frozenset[str] = frozenset()) -> list[_Candidate]:
+    """Every ``affecta`` entry point, imported unless ``disabled`` names it; a plugin name two
+    distributions claim is refused for both, unimported (see :func:`_claimed_twice`)."""
     seen: set[tuple[str, str, str]] = set()
     found = []
     for ep in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
@@ -232,7 +261,9 @@ def _entry_point_candidates() -> list[_Candidate]:
             _distribution_name(ep),
             ep.value,
         )
-        if ep.name in claimed_twice:
+        if ep.name in disabled:
+            c.disabled = True
+        elif ep.name in claimed_twice:
             c.error = claimed_twice[ep.name]
         else:
             c.obj, c.error = _import_entry_point(ep)
@@ -335,10 +366,12 @@ def load_plugins(
     config = config if config is not None else Config()
     if autoload is None:
         autoload = autoload_enabled()
+    disabled = disabled_plugins()
     with _loading("the built-in plugins"):
-        candidates = _builtin_candidates(builtins)
+        candidates = _builtin_candidates(builtins, disabled)
     if autoload:
-        candidates += _entry_point_candidates()  # (each import names itself if interrupted)
+        # (each import names itself if interrupted)
+        candidates += _entry_point_candidates(disabled)
     candidates += _code_candidates(extra)
 
     pm = make_manager()
@@ -380,6 +413,10 @@ def _register(
     taken: dict[str, Attribute],
     clashes: dict[str, str],
 ) -> PluginInfo:
+    if c.disabled:
+        log.info("plugin %s (%s): disabled by $%s; not imported", c.name, c.source,
+                 DISABLE_PLUGINS_ENV)  # fmt: skip
+        return PluginInfo(c.name, c.version, c.source, c.module, loaded=False, disabled=True)
     if c.error is not None:
         return _refuse(c, c.error)
     if pm.has_plugin(c.name):
@@ -644,11 +681,13 @@ __all__ = [
     "BUILTIN_SOURCE",
     "CODE_SOURCE",
     "DISABLE_AUTOLOAD_ENV",
+    "DISABLE_PLUGINS_ENV",
     "ENTRY_POINT_GROUP",
     "PluginInfo",
     "Plugins",
     "attribute_json",
     "autoload_enabled",
+    "disabled_plugins",
     "load_plugins",
     "make_manager",
 ]

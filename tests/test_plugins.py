@@ -733,3 +733,56 @@ def test_a_plugin_needing_a_setting_the_config_lacks_leaves_the_others_measured(
         "[attributes.humidity.settings] table with what the plugin needs"
     )
     assert plugins.unclaimed_sections == ("humidity",)  # (kept aside: a broken plugin's)
+
+
+def test_a_plugin_named_in_the_disable_list_is_not_imported_and_is_no_fault(
+    site, capsys, monkeypatch
+):
+    """A plugin that crashes (or hangs) at import is set aside by name, the others kept:
+    before, only uninstalling it or dropping every installed plugin did that."""
+    from app.cli import main
+    from app.plugins import DISABLE_PLUGINS_ENV
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site("affecta-crashy", "affecta_crashy", "raise RuntimeError('no device')\n")
+    site("affecta-thing", "affecta_thing", sampler_source("thing_size"))
+    monkeypatch.delitem(sys.modules, "affecta_crashy", raising=False)
+    assert main(["plugins"]) == 1  # (the crash is a fault while it is not disabled)
+    capsys.readouterr()
+    monkeypatch.setenv(DISABLE_PLUGINS_ENV, "affecta_crashy, audio_level")
+    monkeypatch.delitem(sys.modules, "affecta_crashy", raising=False)
+    plugins = load_plugins(autoload=True)
+    assert "affecta_crashy" not in sys.modules  # not imported at all
+    off = {p.name: p for p in plugins.plugins if p.disabled}
+    assert set(off) == {"affecta_crashy", "audio_level"}
+    assert not any(p.broken for p in plugins.plugins)
+    assert "thing_size" in plugins.attributes and "time_of_drive" in plugins.attributes
+    assert "audio_level" not in plugins.attributes  # (a built-in can be disabled too)
+    assert main(["plugins"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        f"affecta_crashy 1.2.3 (affecta-crashy: affecta_crashy)  disabled by ${DISABLE_PLUGINS_ENV}"
+        in out
+    )
+
+
+def test_a_stored_map_goes_on_with_a_disabled_plugins_attribute_missing(
+    tmp_path, monkeypatch, capsys
+):
+    from app.cli import main
+    from app.plugins import DISABLE_PLUGINS_ENV
+
+    state = tmp_path / "state"
+    args = ["simulate", "--state", str(state), "--minutes", "2", "--seed", "1", "--people", "0",
+            "--mode", "explore", "--no-web", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    monkeypatch.setenv(DISABLE_PLUGINS_ENV, "room_colour")
+    capsys.readouterr()
+    assert main(args) == 0
+    from app.store import Store, store_path
+
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        first, second = (store.measurements(run_id=run) for run in (1, 2))
+    colour = [d for d in first[0].raw if d.startswith("room_colour")]
+    assert colour and all(m.raw[d] is not None for m in first for d in colour)
+    assert second and all(m.raw[d] is None for m in second for d in colour)  # missing, kept

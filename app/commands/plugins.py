@@ -52,14 +52,18 @@ def _plugins(args: argparse.Namespace) -> int:
     else:
         print(render_plugins(plugins.plugins), end="")
     # 1 when a plugin, or one of its samplers, was refused: a plugin's CI can tell
-    return 1 if any(p.errors or not p.loaded for p in plugins.plugins) else 0
+    return 1 if any(p.broken for p in plugins.plugins) else 0
 
 
 def render_plugins(infos: tuple[PluginInfo, ...]) -> str:
     """The text listing: one block per plugin, one line per attribute."""
+    from app.plugins import DISABLE_PLUGINS_ENV
+
     lines: list[str] = []
     for p in infos:
         status = "" if p.loaded else "  NOT LOADED"
+        if p.disabled:
+            status = f"  disabled by ${DISABLE_PLUGINS_ENV}"
         lines.append(f"{p.name} {p.version} ({p.source}: {p.module}){status}")
         for a in p.attributes:
             shown = ", ".join(f"[{low:g}, {high:g}]" for low, high in dict.fromkeys(a.bounds))
