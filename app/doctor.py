@@ -581,7 +581,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
             "set [map] back to the stored map's, or start a new state directory",
         )
     try:
-        check_measured_like_before(fitted.enabled, measured, folder)
+        changed = check_measured_like_before(fitted.enabled, measured, folder)
     except MapNormalisationError as exc:
         return Check(name, False, str(exc).replace("\n", " "), "as it says")
     missing = [a.name for a in fitted.enabled if isinstance(a.sampler, Unavailable)]
@@ -591,7 +591,7 @@ def check_stored_map(config: Config, cli_state: str | None = None) -> Check:
             f"the robot will start, but {', '.join(missing)} will be missing in every "
             "measurement (not measured now: disabled, or its plugin is not loaded)"
         )
-    return Check(name, True, detail)
+    return Check(name, True, "; ".join([detail, *(f"warning: {c}" for c in changed)]))
 
 
 def check_behavior_table(config: Config, cli_state: str | None = None) -> Check:

@@ -276,12 +276,15 @@ def check_measured_like_before(
     attributes: Sequence[Attribute],
     previous: Mapping[str, Any] | None,
     state_dir: str | os.PathLike[str],
-) -> None:
+) -> list[str]:
     """Refuse a change of bounds or unit of an attribute the stored map learned (the weights
-    are checked with the map itself); a change of the plugin that measures it is a warning."""
+    are checked with the map itself); a change of the plugin or code that measures it is a
+    warning, logged and returned (``affecta doctor`` shows it): it may be an upgrade that
+    moved its code, or another distribution's plugin of the same name measuring otherwise."""
     if not previous:
-        return
+        return []
     problems = []
+    changed = []
     for a in attributes:
         before = previous.get(a.name)
         if isinstance(a.sampler, Unavailable) or not isinstance(before, dict):
@@ -306,21 +309,19 @@ def check_measured_like_before(
         elif before.get("plugin") != a.plugin or before.get("code", _code_of(a.sampler)) != (
             _code_of(a.sampler)
         ):
-            log.warning(
-                "attribute %s was measured by plugin %r (%s) when the map learned it, now by "
-                "%r (%s): if that is not the same measurement, its readings and the map's do "
-                "not mix",
-                a.name,
-                before.get("plugin"),
-                before.get("code", "?"),
-                a.plugin,
-                _code_of(a.sampler),
+            changed.append(
+                f"attribute {a.name} was measured by plugin {before.get('plugin')!r} "
+                f"({before.get('code', '?')}) when the map learned it, now by {a.plugin!r} "
+                f"({_code_of(a.sampler)}): if that is not the same measurement, its readings "
+                "and the map's do not mix"
             )
+            log.warning("%s", changed[-1])
     if problems:
         raise MapNormalisationError(
             f"the stored map in {os.fspath(state_dir)} would be mixed with other numbers:\n"
             + "\n".join(problems)
         )
+    return changed
 
 
 def _code_of(sampler: Any) -> str:

@@ -528,3 +528,38 @@ def test_map_extend_into_a_directory_that_cannot_be_made_is_one_line_and_the_old
     err = capsys.readouterr().err
     assert err == f"affecta: {target}: cannot make the new state directory ({reason})\n"
     assert (tmp_path / "old" / DB_NAME).read_bytes() == old_bytes
+
+
+def test_doctor_says_when_another_plugins_code_now_measures_a_learned_attribute(
+    tmp_path, monkeypatch, capsys
+):
+    """Another distribution's plugin of the same name taking over an attribute (the first
+    uninstalled) was one log line at start, and ``doctor`` said all was well."""
+    import json
+    import sqlite3
+
+    from app.cli import main
+    from app.config import Config
+    from app.doctor import check_stored_map
+    from app.store import store_path
+
+    state = tmp_path / "state"
+    assert main(["simulate", "--state", str(state), "--minutes", "2", "--seed", "1",
+                 "--people", "0", "--mode", "explore", "--no-web", "--quiet"]) == 0  # fmt: skip
+    capsys.readouterr()
+    monkeypatch.setenv("AFFECTA_STATE_DIR", str(state))
+    assert "warning" not in check_stored_map(Config()).detail
+    db = sqlite3.connect(store_path(state))
+    (text,) = db.execute("SELECT config FROM runs").fetchone()
+    config = json.loads(text)
+    config["measured"]["time_of_drive"]["code"] = "affecta_other.TimeOfDrive"
+    db.execute("UPDATE runs SET config = ?", (json.dumps(config),))
+    db.commit()
+    db.close()
+    check = check_stored_map(Config())
+    assert check.ok
+    assert (
+        "warning: attribute time_of_drive was measured by plugin 'time_of_drive' "
+        "(affecta_other.TimeOfDrive) when the map learned it, now by 'time_of_drive' "
+        "(plugins.time_of_drive." in check.detail
+    )
