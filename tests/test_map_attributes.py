@@ -356,9 +356,10 @@ def _drop_builtin(monkeypatch, name):
     from app import plugins
 
     real = plugins._builtin_candidates
-    monkeypatch.setattr(
-        plugins, "_builtin_candidates", lambda builtins: real([b for b in builtins if b[0] != name])
-    )
+    def without(builtins, *rest):
+        return real([b for b in builtins if b[0] != name], *rest)
+
+    monkeypatch.setattr(plugins, "_builtin_candidates", without)
 
 
 def test_an_uninstalled_plugins_leftover_section_is_fine_while_the_map_has_its_attribute(
