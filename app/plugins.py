@@ -442,6 +442,15 @@ def _register(
     for impl in pm.hook.affecta_attributes.get_hookimpls():
         if impl.plugin_name != c.name:
             continue
+        if impl.wrapper or impl.hookwrapper:
+            # each plugin's hook is called on its own (so a fault is that plugin's, and the
+            # others still load), not through pluggy's chain: there is nothing to wrap
+            errors.append(
+                "affecta_attributes is a wrapper (@hookimpl(wrapper=True) or hookwrapper): "
+                "affecta calls each plugin's hook on its own, so there is nothing to wrap; "
+                "make it a plain @hookimpl returning your samplers"
+            )
+            continue
         kwargs = {"config": config}
         log.debug("plugin %s: calling its affecta_attributes()", c.name)
         try:

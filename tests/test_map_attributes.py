@@ -356,6 +356,7 @@ def _drop_builtin(monkeypatch, name):
     from app import plugins
 
     real = plugins._builtin_candidates
+
     def without(builtins, *rest):
         return real([b for b in builtins if b[0] != name], *rest)
 

@@ -786,3 +786,21 @@ def test_a_stored_map_goes_on_with_a_disabled_plugins_attribute_missing(
     colour = [d for d in first[0].raw if d.startswith("room_colour")]
     assert colour and all(m.raw[d] is not None for m in first for d in colour)
     assert second and all(m.raw[d] is None for m in second for d in colour)  # missing, kept
+
+
+@pytest.mark.parametrize("kind", ["wrapper=True", "hookwrapper=True"])
+def test_a_wrapper_hook_is_refused_with_why_not_taken_for_a_generator(kind):
+    """affecta calls each plugin's hook on its own, not through pluggy's chain: a wrapper's
+    generator was reported as "must return a list of samplers, got <generator ...>"."""
+
+    class Wrapping:
+        @hookimpl(**{kind.split("=")[0]: True})
+        def affecta_attributes(self, config):
+            yield
+            return []
+
+    plugins = load_plugins(builtins=(), extra=[("wrapping", Wrapping())], autoload=False)
+    (info,) = plugins.plugins
+    assert info.broken
+    assert info.errors[0].startswith("affecta_attributes is a wrapper")
+    assert "generator" not in info.errors[0]
