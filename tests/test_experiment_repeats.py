@@ -449,3 +449,39 @@ def test_run_files_do_not_hold_the_web_token(tmp_path, monkeypatch):
     _no_runs(monkeypatch)
     again = run_repeats(["paper"], [1], tmp_path, protocol=TINY, base_config=base, jobs=1)
     assert again["paper"][0]["resumed"] is True
+
+
+def test_a_repeat_of_many_seeds_runs_them_all_without_the_executors_worker_limit_hang(tmp_path):
+    """ProcessPoolExecutor's max_tasks_per_child hangs for good once a worker exits at its
+    limit with jobs still queued (CPython gh-115634, 3.11 to 3.15b3): the 100-seed repeat
+    stopped at 40 of 200 runs with every worker gone. 60 jobs on 2 workers must all finish
+    (in a child, so a hang fails the test instead of the suite)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "many.py"
+    script.write_text(
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from app.experiment.repeats import _run_in_pool\n\n"
+        "def work(job):\n"
+        "    return [{'strategy': job[0][0], 'seed': job[1]}]\n\n"
+        "if __name__ == '__main__':\n"
+        "    out = Path(sys.argv[1])\n"
+        "    todo = [(('s',), seed, {}, str(out), None) for seed in range(60)]\n"
+        "    results = {}\n"
+        "    _run_in_pool(work, todo, 2, results, None, 60, out)\n"
+        "    print(len(results))\n"
+    )
+    try:
+        done = subprocess.run(
+            [sys.executable, str(script), str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            cwd=Path(__file__).resolve().parent.parent,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("the pool hung before its 60 jobs were done")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["60"]

@@ -300,6 +300,10 @@ def _start_worker(scratch: str) -> None:
         pass
 
 
+#: Jobs (seeds) a worker process runs before the pool is replaced (see :func:`_run_in_pool`).
+JOBS_PER_WORKER = 25
+
+
 def _run_in_pool(
     work: Callable[[Job], list[dict[str, Any]]],
     todo: list[Job],
@@ -317,10 +321,19 @@ def _run_in_pool(
     becomes :class:`WorkerDied` (the finished runs are on disk already; the next call
     resumes). On any other way out (Ctrl-C, SIGTERM, a failing run) the workers are
     terminated, not waited for: a run can take minutes.
+
+    The jobs go to a fresh pool every :data:`JOBS_PER_WORKER` jobs a worker, so no worker
+    process lives for the whole repeat (the simulation's caches do not grow without bound).
+    The executor's own ``max_tasks_per_child`` would do that, but through Python 3.15b3 it
+    hangs for good once a worker exits at its limit with jobs still queued (CPython
+    gh-115634): the 100-seed repeat stopped at 40 of 200 runs, every worker gone.
     """
     scratch = tempfile.mkdtemp(prefix="affecta-repeat-")
+    batch = workers * JOBS_PER_WORKER
     try:
-        _run_in_pool_with(work, todo, workers, results, progress, total, out, scratch)
+        for start in range(0, len(todo), batch):
+            part = todo[start : start + batch]
+            _run_in_pool_with(work, part, workers, results, progress, total, out, scratch)
     finally:  # (the workers are gone by now: _stop joined them, or shutdown waited)
         shutil.rmtree(scratch, ignore_errors=True)
 
@@ -340,7 +353,6 @@ def _run_in_pool_with(
         mp_context=_worker_context(),
         initializer=_start_worker,
         initargs=(scratch,),
-        max_tasks_per_child=10,  # (the simulation's caches do not grow without bound)
     )
     pending: dict[Future[list[dict[str, Any]]], Job] = {}
     try:
