@@ -158,6 +158,11 @@ class Plugins:
             if name not in kept:
                 raise ConfigError(config.source, f"attributes.{name}", self._unclaimed(name))
 
+    def missing(self, name: str) -> str:
+        """Why no attribute ``name`` is there to use: what is available, and the plugins
+        with errors or disabled, one of which may be the one that provides it."""
+        return self._unclaimed(name)
+
     def _unclaimed(self, name: str) -> str:
         available = ", ".join(sorted(self.attributes)) or "(none)"
         problem = f"no plugin provides an attribute {name!r}; available: {available}"

@@ -62,9 +62,8 @@ def _extend(args: argparse.Namespace) -> int:
     attributes = []
     for name in names:
         attribute = plugins.attributes.get(name)
-        if attribute is None:
-            available = ", ".join(plugins.attributes) or "(none)"
-            raise UserError(f"no plugin provides an attribute {name!r}; available: {available}")
+        if attribute is None:  # (naming a broken or disabled plugin that may be its)
+            raise UserError(plugins.missing(name))
         if not attribute.enabled:
             raise UserError(
                 f"{name} is disabled in the config; enable it "
