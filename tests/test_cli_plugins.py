@@ -193,6 +193,8 @@ def test_map_extend_refuses_unknown_and_disabled_attributes(tmp_path, capsys):
     config = write_config(tmp_path, "[attributes.audio_level]\nenabled = false\n")
     assert main([*argv, "--attribute", "audio_level", "--config", config]) == 2
     assert "audio_level is disabled in the config" in capsys.readouterr().err
+    assert main([*argv, "--attribute", "audio_level"]) == 2
+    assert "no store in" in capsys.readouterr().err
 
 
 def test_map_extend_names_the_plugin_that_may_provide_a_missing_attribute(
@@ -208,5 +210,3 @@ def test_map_extend_names_the_plugin_that_may_provide_a_missing_attribute(
     err = capsys.readouterr().err
     assert "no plugin provides an attribute 'audio_level'" in err
     assert f"(disabled by ${DISABLE_PLUGINS_ENV}: audio_level)" in err
-    assert main([*argv, "--attribute", "audio_level"]) == 2
-    assert "no store in" in capsys.readouterr().err
