@@ -76,7 +76,9 @@ CONTENT_TYPES: Mapping[str, str] = {
 
 API_GET = ("/api/state", "/api/map", "/api/votes", "/api/measurements", "/events")
 VOTE_PATH = "/api/vote"
-_QUESTION_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: A question id as the vote box makes them ("q3"); always :meth:`re.Pattern.fullmatch`, since
+#: ``$`` in a ``match`` also matches before a trailing newline ("q5\n" would pass).
+_QUESTION_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _VOTE_KEYS = frozenset({"question_id", "choice", "token"})
 
 #: Seconds a refused event stream is told to wait (``Retry-After``): slots free up as pages
@@ -383,7 +385,7 @@ class WebServer:
             raise HttpError(400, "token must be a string")
         self.gate.check(client, header_token or field_token)
         question_id, choice = body.get("question_id"), body.get("choice")
-        if not isinstance(question_id, str) or not _QUESTION_ID.match(question_id):
+        if not isinstance(question_id, str) or not _QUESTION_ID.fullmatch(question_id):
             raise HttpError(400, "question_id must be the id of the question shown, like 'q3'")
         if choice not in CHOICES:
             raise HttpError(400, f"choice must be 'first' or 'second', got {choice!r}")
@@ -517,6 +519,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
     """One request. Answers only the routes above; everything else is a JSON 4xx."""
 
     server: _HTTPServer
+    raw_requestline: bytes  # (set by the base class; typeshed does not declare it)
     server_version = "affecta-web"
     sys_version = ""
     #: Socket timeout: a client that stops sending (or reading) is dropped after this long.
@@ -564,10 +567,22 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self._json(code, {"error": text})
 
     def parse_request(self) -> bool:
-        """The base class's parsing, but HTTP/0.9 (no headers, so no Host) is refused."""
+        """The base class's parsing, but HTTP/0.9 (no headers, so no Host) is refused.
+
+        A bare two-word request line ("GET /face") is refused before the base class reads
+        headers: an HTTP/0.9 client sends none, and would wait for the socket timeout with no
+        answer while the base class waited for a blank line that never comes.
+        """
+        words = str(self.raw_requestline, "iso-8859-1").rstrip("\r\n").split()
+        if len(words) == 2:  # (the base class takes exactly this as HTTP/0.9)
+            self.command = ""
+            self.request_version = "HTTP/0.9"
+            self.requestline = " ".join(words)
+            self.send_error(400, "HTTP/0.9 is not supported: send HTTP/1.0 or 1.1")
+            return False
         if not super().parse_request():
             return False
-        if self.request_version == "HTTP/0.9":
+        if self.request_version == "HTTP/0.9":  # ("GET / HTTP/0.9", with headers after it)
             self.send_error(400, "HTTP/0.9 is not supported: send HTTP/1.0 or 1.1")
             return False
         return True
@@ -789,6 +804,11 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         if origin is not None and _netloc(origin) != (self.headers.get("Host") or "").lower():
             raise HttpError(403, "votes from another site's page are refused")
         raw = self.rfile.read(length)
+        if len(raw) < length:  # the client shut its side: what came is not the whole vote
+            self.close_connection = True
+            raise HttpError(
+                400, f"the body ended after {len(raw)} of its {length} bytes (Content-Length)"
+            )
         try:
             body = json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
