@@ -234,6 +234,13 @@ class QuestionBridge:
     :class:`~app.votes.VoteBox` has no way to unsubscribe, so :meth:`detach` only silences the
     listener; a server that stops and starts again makes a new bridge. ``clock_rate`` gives the
     robot clock's current rate for each payload (see :func:`question_data`).
+
+    The vote box calls its listeners outside its lock, from whichever thread changed it: an
+    answer from the web thread, the close from the tree's. Each event's state is read and
+    published under one lock of the bridge's, so the question events reach the hub in the
+    order the states were read: otherwise an answer's "open" state, read before the tree
+    closed the question but published after the "closed" event, became the hub's latest
+    question, replayed as open to every page that (re)connected.
     """
 
     def __init__(
@@ -250,6 +257,7 @@ class QuestionBridge:
         self._clock_rate = clock_rate
         self._active = threading.Event()
         self._active.set()
+        self._lock = threading.Lock()  # read-and-publish, one event at a time (see above)
         votebox.subscribe(self._on_vote_event)
         self.publish_current()
 
@@ -258,25 +266,31 @@ class QuestionBridge:
 
     def publish_current(self) -> None:
         """Publish the vote box's state now (so a fresh page starts from the truth)."""
-        question = self._votebox.current
-        answer = None if question is None else self._votebox.answer_for(question.id)
-        now = self._clock.now()
-        data = question_data(question, answer, now=now, clock_rate=self._rate())
-        self._hub.publish(QUESTION, now, **data)
+        with self._lock:
+            question = self._votebox.current
+            answer = None if question is None else self._votebox.answer_for(question.id)
+            now = self._clock.now()
+            data = question_data(question, answer, now=now, clock_rate=self._rate())
+            self._hub.publish(QUESTION, now, **data)
 
     def _on_vote_event(self, event: str, item: Question | Answer | None) -> None:
         if not self._active.is_set():
             return
-        now = self._clock.now()
-        if event == "closed":
-            data = question_data(None, None, now=now)
-            if isinstance(item, Question):
-                data["closed_id"] = item.id
-        else:
-            question = self._votebox.current
-            answer = None if question is None else self._votebox.answer_for(question.id)
-            data = question_data(question, answer, now=now, clock_rate=self._rate())
-        self._hub.publish(QUESTION, now, **data)
+        with self._lock:
+            now = self._clock.now()
+            if event == "closed":
+                data = question_data(None, None, now=now)
+                if isinstance(item, Question):
+                    data["closed_id"] = item.id
+            else:
+                question = self._votebox.current
+                if question is None:
+                    # Closed since this event: the "closed" event went out before this one got
+                    # the lock, or goes out after it; an "open: false" here would lose its id.
+                    return
+                answer = self._votebox.answer_for(question.id)
+                data = question_data(question, answer, now=now, clock_rate=self._rate())
+            self._hub.publish(QUESTION, now, **data)
 
     def detach(self) -> None:
         self._active.clear()
