@@ -9,7 +9,9 @@ bounded (socket timeouts, joins), never asserted on.
 
 from __future__ import annotations
 
+import http.client
 import json
+import logging
 import socket
 import threading
 from typing import Any
@@ -20,6 +22,7 @@ from test_web_server import Client, Stream, ask, make_server
 from app.clock import VirtualClock
 from app.events import Event, EventHub
 from app.votes import VoteBox
+from app.web import WebServer
 from app.web.schema import QUESTION
 
 
@@ -100,6 +103,129 @@ def test_a_vote_body_cut_short_of_its_content_length_is_refused(
             status, data = status_and_json(read_reply(sock))
         assert status == 400 and "Content-Length" in data["error"]
         assert votebox.answer_for(question.id) is None
+
+
+# ---- guessing the pairing code from many addresses -----------------------------------------
+
+
+def vote_from(server: WebServer, source: str, question_id: str, token: str) -> tuple[int, Any]:
+    """A vote sent from ``source`` (any 127.x.y.z is this machine's to connect from)."""
+    conn = http.client.HTTPConnection(
+        "127.0.0.1", server.port, timeout=5, source_address=(source, 0)
+    )
+    try:
+        body = json.dumps({"question_id": question_id, "choice": "first", "token": token})
+        conn.request("POST", "/api/vote", body, {"Content-Type": "application/json"})
+        response = conn.getresponse()
+        return response.status, json.loads(response.read())
+    finally:
+        conn.close()
+
+
+def as_other_devices(server: WebServer, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make every loopback address but 127.0.0.1 count as another machine on the network, so
+    one test can be a crowd of devices (or one device with many addresses)."""
+    monkeypatch.setattr(server, "is_local_client", lambda address: address == "127.0.0.1")
+
+
+def test_rotating_addresses_does_not_buy_more_guesses_at_the_code(
+    hub: EventHub,
+    votebox: VoteBox,
+    clock: VirtualClock,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The wrong-token limit was per address only: a new address per guess was never slowed
+    (the review's 298 loopback aliases got 298 plain 403s in half a second). Past the
+    network's budget every token try from another device is refused, even the right one,
+    until the pause ends; the robot's own screen votes on."""
+    from app.web.server import ServerLimits
+
+    real = VirtualClock()  # the limits count real time
+    with make_server(
+        hub,
+        votebox,
+        clock,
+        require_token=True,
+        token="424242",
+        token_attempts_per_min=3,
+        gate_clock=real,
+        limits=ServerLimits(network_wrong_tokens=5, wrong_token_pause_s=300.0),
+    ) as server:
+        as_other_devices(server, monkeypatch)
+        question = ask(votebox, clock, timeout_s=10_000)
+        caplog.set_level(logging.WARNING, logger="app.web.security")
+        for n in range(1, 6):  # five devices, one wrong guess each: under every per-device limit
+            status, data = vote_from(server, f"127.0.1.{n}", question.id, f"00000{n}")
+            assert status == 403, data
+        status, data = vote_from(server, "127.0.1.6", question.id, "424242")
+        assert status == 429 and "from the network" in data["error"]
+        for n in range(7, 10):
+            assert vote_from(server, f"127.0.1.{n}", question.id, "424242")[0] == 429
+        assert votebox.answer_for(question.id) is None
+        paused = [r for r in caplog.records if "paused" in r.getMessage()]
+        assert len(paused) == 1  # said once, not once per refused try
+        # The robot's own screen is handed the code and votes on.
+        assert vote_from(server, "127.0.0.1", question.id, "424242")[0] == 200
+        question = ask(votebox, clock, timeout_s=10_000)
+        clock.advance(1000)  # the robot's clock (a fast simulation) does not end the pause
+        real.advance(299)
+        assert vote_from(server, "127.0.1.10", question.id, "424242")[0] == 429
+        real.advance(2)
+        assert vote_from(server, "127.0.1.10", question.id, "424242")[0] == 200
+
+
+def test_an_ipv6_device_is_counted_by_its_64_and_ipv4_as_itself() -> None:
+    """A device picks any address in its network's /64 (privacy addresses), so per-device
+    wrong tokens are counted per /64; an IPv4 client of a dual-stack socket is itself."""
+    from app.web.security import guesser_key
+
+    assert guesser_key("2001:db8:1:2::1") == guesser_key("2001:db8:1:2:ffff:1:2:3")
+    assert guesser_key("2001:db8:1:2::1") == "2001:db8:1:2::/64"
+    assert guesser_key("2001:db8:1:2::1") != guesser_key("2001:db8:1:3::1")
+    assert guesser_key("fe80::1%eth0") == guesser_key("fe80::2")
+    assert guesser_key("::ffff:192.0.2.7") == guesser_key("192.0.2.7") == "192.0.2.7"
+    assert guesser_key("192.0.2.7") != guesser_key("192.0.2.8")
+
+
+def test_a_scan_of_addresses_neither_pushes_a_guessers_record_out_nor_fills_memory() -> None:
+    """The record of wrong tokens was capped at 10,000 addresses, oldest first: a scan of
+    addresses pushed a guesser's own record out, and its per-device limit with it, while
+    filling the cap. Now the network's pause stops the scan after a few wrong tokens, and
+    only those are kept."""
+    from app.web.security import HttpError, TokenGate
+
+    real = VirtualClock()
+    gate = TokenGate("424242", clock=real, attempts_per_min=2)
+    for guess in ("000000", "000001"):
+        with pytest.raises(HttpError):
+            gate.check("192.0.2.1", guess)
+    for n in range(10_001):  # a scan of addresses, a wrong token from each
+        with pytest.raises(HttpError):
+            gate.check(f"10.0.{n // 256}.{n % 256}", "999999")
+        real.advance(0.001)
+    with pytest.raises(HttpError) as refused:
+        gate.check("192.0.2.1", "424242")
+    assert refused.value.status == 429
+    assert len(gate._failures) <= 21  # the network's 20 wrong tokens and the guesser's
+
+
+def test_a_guesser_gets_about_four_tries_a_minute_however_it_paces_them() -> None:
+    """The rate docs/web.md states (about 174 days to try every code): a guesser sending
+    from a new address every half second of real time, for an hour, has at most twenty
+    guesses checked per five minutes; without the network's limit it had all 7,200."""
+    from app.web.security import HttpError, TokenGate
+
+    real = VirtualClock()
+    gate = TokenGate("424242", clock=real, attempts_per_min=10)
+    checked = 0
+    for n in range(7200):
+        try:
+            gate.check(f"10.1.{n // 256}.{n % 256}", "999999")
+        except HttpError as refused:
+            checked += refused.status == 403  # (429: refused without a look at the token)
+        real.advance(0.5)
+    assert checked <= 20 * 12
 
 
 # ---- a vote racing the close -----------------------------------------------------------------

@@ -80,6 +80,7 @@ def make_server(hub: EventHub, votebox: VoteBox | None, clock: VirtualClock, **k
     store_path = kw.pop("store_path", None)
     gate_clock = kw.pop("gate_clock", None)
     best_rule = kw.pop("best_rule", None)
+    limits = kw.pop("limits", None)
     config = WebConfig(port=0, **kw)
     return WebServer(
         hub,
@@ -89,6 +90,7 @@ def make_server(hub: EventHub, votebox: VoteBox | None, clock: VirtualClock, **k
         clock=clock,
         gate_clock=gate_clock,
         best_rule=best_rule,
+        **({} if limits is None else {"limits": limits}),
     )
 
 

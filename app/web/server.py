@@ -32,6 +32,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
@@ -48,8 +49,11 @@ from app.web.api import StoreReader, to_json
 from app.web.clockrate import ClockRate
 from app.web.schema import QUESTION, QuestionBridge, question_data, refreshed_question
 from app.web.security import (
+    NETWORK_WINDOW_S,
+    NETWORK_WRONG_TOKENS,
     SECURITY_HEADERS,
     TOKEN_HEADER,
+    WRONG_TOKEN_PAUSE_S,
     HttpError,
     TokenGate,
     allowed_hosts,
@@ -86,6 +90,18 @@ _VOTE_KEYS = frozenset({"question_id", "choice", "token"})
 STREAM_RETRY_AFTER_S = 5
 #: How often an idle event stream checks whether its page hung up (seconds of real time).
 HANGUP_POLL_S = 0.5
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """What the server allows beyond ``[web]``'s settings: the module's constants, which say
+    why each is what it is; tests lower them instead of opening hundreds of sockets."""
+
+    #: Wrong tokens the network may send in ``network_window_s`` (see app.web.security).
+    network_wrong_tokens: int = NETWORK_WRONG_TOKENS
+    network_window_s: float = NETWORK_WINDOW_S
+    #: Seconds every token try from the network is then refused.
+    wrong_token_pause_s: float = WRONG_TOKEN_PAUSE_S
 
 
 def _load_static() -> dict[str, tuple[bytes, str]]:
@@ -187,6 +203,7 @@ class WebServer:
     pages count a question's time down at the simulation's pace. ``best_rule`` names a node's
     best behaviour on the map page: the robot's strategy's (see :func:`~app.web.api.map_data`);
     ``best_rule_for(store)``, for a stored run, looks it up in the store at each request.
+    ``limits``: see :class:`ServerLimits` (the defaults, unless a test lowers them).
     """
 
     def __init__(
@@ -200,8 +217,10 @@ class WebServer:
         gate_clock: Clock | None = None,
         best_rule: BestRule | None = None,
         best_rule_for: Callable[[Store], BestRule] | None = None,
+        limits: ServerLimits | None = None,
     ) -> None:
         self.hub = hub
+        self.limits = limits if limits is not None else ServerLimits()
         self.votebox = votebox
         self.config = config
         self.clock = clock
@@ -217,6 +236,9 @@ class WebServer:
             token,
             clock=gate_clock if gate_clock is not None else MonotonicClock(),
             attempts_per_min=config.token_attempts_per_min,
+            network_attempts=self.limits.network_wrong_tokens,
+            network_window_s=self.limits.network_window_s,
+            pause_s=self.limits.wrong_token_pause_s,
         )
         self.static = _load_static()
         self.loopback = is_loopback_host(config.host)
@@ -383,7 +405,7 @@ class WebServer:
         field_token = body.get("token")
         if field_token is not None and not isinstance(field_token, str):
             raise HttpError(400, "token must be a string")
-        self.gate.check(client, header_token or field_token)
+        self.gate.check(client, header_token or field_token, local=self.is_local_client(client))
         question_id, choice = body.get("question_id"), body.get("choice")
         if not isinstance(question_id, str) or not _QUESTION_ID.fullmatch(question_id):
             raise HttpError(400, "question_id must be the id of the question shown, like 'q3'")
