@@ -101,6 +101,16 @@ def test_unit_is_a_notify_service_with_a_watchdog_restart_and_state_dir():
         assert ("Service", key) not in s, f"{key}= would break serial, camera or audio"
 
 
+def test_unit_gives_the_web_servers_connections_and_the_apps_files_room():
+    """A service's default soft limit of 1024 open files was all one device's idle
+    connections needed to starve the robot (no descriptor left to reopen its serial port)."""
+    from app.web.server import APP_FILES, MAX_CONNECTIONS
+
+    s = unit_settings(UNIT.read_text())
+    limit = int(one(s, "Service", "LimitNOFILE"))
+    assert limit > 1024 and limit >= MAX_CONNECTIONS + APP_FILES
+
+
 def test_exec_start_is_a_command_line_affecta_accepts():
     s = unit_settings(UNIT.read_text())
     argv = shlex.split(one(s, "Service", "ExecStart"))

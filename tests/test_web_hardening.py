@@ -17,7 +17,7 @@ import threading
 from typing import Any
 
 import pytest
-from test_web_server import Client, Stream, ask, make_server
+from test_web_server import Client, Stream, ask, make_server, wait_until
 
 from app.clock import VirtualClock
 from app.events import Event, EventHub
@@ -42,14 +42,31 @@ def votebox() -> VoteBox:
 
 
 def read_reply(sock: socket.socket) -> bytes:
-    """Everything the server sends until it closes (or the socket's timeout: then what came)."""
+    """Everything the server sends until it closes the connection; AssertionError when it
+    has neither closed nor finished within the socket's timeout."""
     chunks = []
     try:
         while chunk := sock.recv(65536):
             chunks.append(chunk)
-    except (TimeoutError, ConnectionResetError):
+    except ConnectionResetError:  # (closed with our unread bytes: what came before counts)
         pass
+    except TimeoutError:
+        raise AssertionError(f"the server kept the connection open; it sent {chunks}") from None
     return b"".join(chunks)
+
+
+def connect(server: WebServer, source: str = "127.0.0.1") -> socket.socket:
+    return socket.create_connection(
+        ("127.0.0.1", server.port), timeout=5, source_address=(source, 0)
+    )
+
+
+def get_face(sock: socket.socket, port: int) -> tuple[int, bytes]:
+    """GET /face on ``sock``: the status and the raw reply."""
+    sock.sendall(b"GET /face HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nConnection: close\r\n\r\n" % port)
+    reply = read_reply(sock)
+    assert reply.startswith(b"HTTP/1."), f"no HTTP reply, got {reply[:80]!r}"
+    return int(reply.split()[1]), reply
 
 
 def status_and_json(reply: bytes) -> tuple[int, Any]:
@@ -103,6 +120,249 @@ def test_a_vote_body_cut_short_of_its_content_length_is_refused(
             status, data = status_and_json(read_reply(sock))
         assert status == 400 and "Content-Length" in data["error"]
         assert votebox.answer_for(question.id) is None
+
+
+# ---- slow, idle and too many connections -----------------------------------------------------
+
+
+def deadline_server(hub: EventHub, votebox: VoteBox, clock: VirtualClock, seconds: float) -> Any:
+    from app.web.server import ServerLimits
+
+    return make_server(hub, votebox, clock, limits=ServerLimits(request_deadline_s=seconds))
+
+
+def test_a_request_trickled_in_line_by_line_is_answered_408_at_its_deadline(
+    hub: EventHub, votebox: VoteBox, clock: VirtualClock
+) -> None:
+    """The socket timeout is per read: a header line every few seconds held the connection,
+    and its thread, for ever. The whole request now has a deadline (here 0.5 s)."""
+    import select
+
+    with deadline_server(hub, votebox, clock, 0.5) as server:
+        with connect(server) as sock:
+            sock.sendall(b"GET /face HTTP/1.1\r\nHost: 127.0.0.1:%d\r\n" % server.port)
+            for _ in range(60):  # a line every 0.05 s, up to 3 s, until the server answers
+                if select.select([sock], [], [], 0.05)[0]:
+                    break
+                try:
+                    sock.sendall(b"X-Slow: yes\r\n")
+                except OSError:
+                    break
+            status, data = status_and_json(read_reply(sock))
+        assert status == 408 and "did not arrive" in data["error"]
+        wait_until("the connection to be freed", lambda: server.connection_count == 0)
+
+
+def test_a_vote_whose_body_never_comes_is_answered_408(
+    hub: EventHub, votebox: VoteBox, clock: VirtualClock
+) -> None:
+    """A body shorter than its Content-Length, the client waiting: it hung for the socket
+    timeout (10 s) and was closed with no answer."""
+    with deadline_server(hub, votebox, clock, 0.5) as server:
+        question = ask(votebox, clock)
+        with connect(server) as sock:
+            sock.sendall(
+                b"POST /api/vote HTTP/1.1\r\nHost: 127.0.0.1:%d\r\n"
+                b'Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{"question_id"'
+                % server.port
+            )
+            status, data = status_and_json(read_reply(sock))
+        assert status == 408 and "did not arrive" in data["error"]
+        assert votebox.answer_for(question.id) is None
+
+
+def test_a_connection_that_sends_nothing_is_closed_at_the_deadline(
+    hub: EventHub, votebox: VoteBox, clock: VirtualClock
+) -> None:
+    """Idle connections (opened and left) are closed without a word, as an idle kept-alive
+    one is, and their slots are free again."""
+    with deadline_server(hub, votebox, clock, 0.5) as server:
+        socks = [connect(server) for _ in range(3)]
+        try:
+            for sock in socks:
+                assert read_reply(sock) == b""
+        finally:
+            for sock in socks:
+                sock.close()
+        wait_until("the connections to be freed", lambda: server.connection_count == 0)
+
+
+def test_one_device_cannot_hold_more_than_its_share_of_connections(
+    hub: EventHub, votebox: VoteBox, clock: VirtualClock, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One device could hold any number of idle connections, each a file descriptor and a
+    thread, until the process had none left (every page dead, the local face too). Past its
+    share it is now refused at once, with a JSON 429; the robot's own screen still gets in."""
+    from app.web.server import ServerLimits
+
+    limits = ServerLimits(
+        max_connections=8, max_connections_per_client=3, local_connection_reserve=3
+    )
+    with make_server(hub, votebox, clock, limits=limits) as server:
+        as_other_devices(server, monkeypatch)
+        held = [connect(server, "127.0.0.2") for _ in range(3)]
+        try:
+            with connect(server, "127.0.0.2") as sock:
+                status, reply = get_face(sock, server.port)
+            assert status == 429, reply
+            head, _, body = reply.partition(b"\r\n\r\n")
+            assert b"Retry-After: 5" in head and b"Content-Security-Policy" in head
+            assert "connections open" in json.loads(body)["error"]
+            with connect(server, "127.0.0.3") as sock:  # another device is served
+                assert get_face(sock, server.port)[0] == 200
+            with connect(server) as sock:  # and so is the robot's own face
+                assert get_face(sock, server.port)[0] == 200
+        finally:
+            for sock in held:
+                sock.close()
+        wait_until("the device's connections to be freed", lambda: server.connection_count == 0)
+        with connect(server, "127.0.0.2") as sock:
+            assert get_face(sock, server.port)[0] == 200
+
+
+def test_devices_together_leave_the_robots_own_face_its_reserve(
+    hub: EventHub, votebox: VoteBox, clock: VirtualClock, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Other machines together get all connections but the local reserve (then 503); the
+    robot's face gets in until every connection is taken, and the server never holds more."""
+    from app.web.server import ServerLimits
+
+    limits = ServerLimits(
+        max_connections=8, max_connections_per_client=2, local_connection_reserve=3
+    )
+    with make_server(hub, votebox, clock, limits=limits) as server:
+        as_other_devices(server, monkeypatch)
+        held = [connect(server, f"127.0.0.{2 + n // 2}") for n in range(5)]
+        try:
+            with connect(server, "127.0.0.9") as sock:
+                status, reply = get_face(sock, server.port)
+            assert status == 503 and b"too many devices" in reply
+            held += [connect(server) for _ in range(2)]  # the robot's face: 7 of 8
+            with connect(server) as sock:
+                assert get_face(sock, server.port)[0] == 200
+            wait_until("that page's connection to be freed", lambda: server.connection_count == 7)
+            held.append(connect(server))
+            wait_until("8 connections", lambda: server.connection_count == 8)
+            with connect(server) as sock:
+                status, reply = get_face(sock, server.port)
+            assert status == 503 and b"too many connections" in reply
+            assert server.connection_count == 8
+        finally:
+            for sock in held:
+                sock.close()
+        wait_until("the connections to be freed", lambda: server.connection_count == 0)
+
+
+def test_out_of_descriptors_the_accept_loop_waits_instead_of_spinning(
+    hub: EventHub, votebox: VoteBox, clock: VirtualClock, caplog: pytest.LogCaptureFixture
+) -> None:
+    """accept() failing with EMFILE leaves the connection queued and the listening socket
+    readable: the loop retried at once, at full CPU, for as long as the descriptors ran out.
+    Now each failure waits ACCEPT_BACKOFF_S first (and says so once)."""
+    import errno
+
+    from app.web import server as web
+
+    class Exhausted:
+        def accept(self) -> Any:
+            raise OSError(errno.EMFILE, "Too many open files")
+
+    class Waits(threading.Event):
+        def __init__(self) -> None:
+            super().__init__()
+            self.waited: list[float | None] = []
+
+        def wait(self, timeout: float | None = None) -> bool:
+            self.waited.append(timeout)
+            return False
+
+    app = make_server(hub, votebox, clock)  # (not started: its accept loop is driven here)
+    app._stopping = waits = Waits()
+    httpd = web._HTTPServer(("127.0.0.1", 0), web._Handler, app, socket.AF_INET)
+    listening = httpd.socket
+    try:
+        httpd.socket = Exhausted()
+        caplog.set_level(logging.WARNING, logger="app.web.server")
+        for _ in range(3):
+            httpd._handle_request_noblock()  # what the loop does when the socket is readable
+    finally:
+        httpd.socket = listening
+        httpd.server_close()
+    assert len(waits.waited) == 3 and set(waits.waited) == {web.ACCEPT_BACKOFF_S}
+    assert len([r for r in caplog.records if "cannot accept" in r.getMessage()]) == 1
+
+
+FULL_SERVER = """
+import os, resource, sys
+resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 4096))  # a systemd service's soft limit
+from app.clock import MonotonicClock
+from app.config import WebConfig
+from app.events import EventHub
+from app.votes import VoteBox
+from app.web import WebServer
+server = WebServer(EventHub(), VoteBox(), config=WebConfig(port=0), clock=MonotonicClock())
+server.start()
+print(server.port, flush=True)
+for line in sys.stdin:
+    with open(os.devnull, "rb"):  # a file the robot needs (its serial port, after a drop)
+        pass
+    print(server.connection_count, len(os.listdir("/proc/self/fd")),
+          resource.getrlimit(resource.RLIMIT_NOFILE)[0], flush=True)
+"""
+
+
+def test_the_default_limits_keep_a_full_server_under_1024_descriptors() -> None:
+    """With its default limits and a full house of idle connections, the server holds well
+    under a systemd service's 1024 descriptors (APP_FILES left for the robot's own files),
+    refuses more with a JSON 503 instead of failing accept(), and can still open a file; its
+    start raised the soft limit to the hard one as well."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from app.web.server import APP_FILES, MAX_CONNECTIONS
+
+    if not Path("/proc/self/fd").is_dir():
+        pytest.skip("needs /proc to count descriptors")
+    assert MAX_CONNECTIONS + APP_FILES <= 1024
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    child = subprocess.Popen(
+        [sys.executable, "-c", FULL_SERVER],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=root,
+    )
+    assert child.stdin is not None and child.stdout is not None
+    held: list[socket.socket] = []
+
+    def ask_child() -> tuple[int, int, int]:
+        child.stdin.write("?\n")  # type: ignore[union-attr]
+        child.stdin.flush()  # type: ignore[union-attr]
+        count, fds, soft = child.stdout.readline().split()  # type: ignore[union-attr]
+        return int(count), int(fds), int(soft)
+
+    try:
+        port = int(child.stdout.readline())
+        for _ in range(MAX_CONNECTIONS):
+            held.append(socket.create_connection(("127.0.0.1", port), timeout=5))
+        for _ in range(10):  # one more than the limit, ten times
+            with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+                sock.sendall(b"GET /face HTTP/1.1\r\nHost: 127.0.0.1:%d\r\n\r\n" % port)
+                status, data = status_and_json(read_reply(sock))
+            assert status == 503 and "too many connections" in data["error"]
+        count, fds, soft = ask_child()  # (the refusals above came after every one was counted)
+        assert count == MAX_CONNECTIONS
+        assert fds <= 1024 - APP_FILES, f"{fds} descriptors open with the server full"
+        assert soft == 4096
+    finally:
+        for sock in held:
+            sock.close()
+        child.kill()
+        child.wait(10)
 
 
 # ---- guessing the pairing code from many addresses -----------------------------------------

@@ -11,6 +11,10 @@ A device that drops off the network without closing is dropped once what was sen
 stays unacknowledged for ``stream_timeout_s``. Streams are limited in all (``max_streams``)
 and per other machine (``max_streams_per_client``), with a reserve for this machine, so no
 device on the network can lock the others, or the robot's own screen, out of live updates.
+Connections are limited the same way (:data:`MAX_CONNECTIONS`, per other machine
+:data:`MAX_CONNECTIONS_PER_CLIENT`, a reserve for this one), and each request must arrive
+whole within :data:`REQUEST_DEADLINE_S`, so idle or trickling clients cannot use up the
+process's file descriptors or threads.
 
 Every request is checked before anything happens, and a refusal is a 4xx JSON error
 ``{"error": "..."}`` that changed nothing. No endpoint can move the robot: the only write is a
@@ -21,12 +25,15 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import http.server
 import importlib.resources
+import io
 import ipaddress
 import json
 import logging
 import re
+import resource
 import select
 import socket
 import threading
@@ -91,11 +98,46 @@ STREAM_RETRY_AFTER_S = 5
 #: How often an idle event stream checks whether its page hung up (seconds of real time).
 HANGUP_POLL_S = 0.5
 
+#: Connections served at once. Each holds a file descriptor and a thread, and the process has
+#: 1024 descriptors under a systemd service's default soft limit: without a bound, one device
+#: opening idle connections took them all (pages dead, the robot's own face too, and no file
+#: left for the robot to reopen its serial port with). 256 leaves :data:`APP_FILES` and more.
+MAX_CONNECTIONS = 256
+#: Connections one other machine may hold at once (more are refused with 429 at once). A
+#: browser opens up to 6 to a site, and each open page's event stream holds one more
+#: (``max_streams_per_client``, 4 by default): 16 serves a phone with several pages open.
+MAX_CONNECTIONS_PER_CLIENT = 16
+#: Connections of :data:`MAX_CONNECTIONS` only this machine (and the named faces) may use:
+#: however many devices connect, the robot's own screen gets in (its page, its stream, its
+#: state and votes are a handful of connections; a local browser's tabs a few more).
+LOCAL_CONNECTION_RESERVE = 32
+#: Seconds a client has to send a whole request (its line, headers and body, or the next one
+#: on a kept-alive connection); then it is answered 408 (silently closed if it sent nothing).
+#: The socket timeout alone is per read, so a header trickled a line every few seconds held
+#: its connection and thread for ever. A phone on weak Wi-Fi sends a vote in well under this.
+REQUEST_DEADLINE_S = 10.0
+#: Seconds the accept loop waits when accept() fails for want of descriptors or memory
+#: (EMFILE, ENFILE, ENOBUFS, ENOMEM): the connection stays queued, so the listening socket
+#: stays readable and the loop would otherwise spin at full CPU retrying it.
+ACCEPT_BACKOFF_S = 0.1
+#: Descriptors the app needs besides the web server's connections: the store (database and
+#: journal), the serial port, the camera, the sound devices, the speech child's pipes, logs,
+#: and files the libraries open. A generous guess; the open-file limit should leave this
+#: much above :data:`MAX_CONNECTIONS` (checked at start, and by the tests against 1024).
+APP_FILES = 256
+#: accept() errors that mean "out of resources", not a bad connection.
+_OUT_OF_RESOURCES = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
+
 
 @dataclass(frozen=True)
 class ServerLimits:
     """What the server allows beyond ``[web]``'s settings: the module's constants, which say
     why each is what it is; tests lower them instead of opening hundreds of sockets."""
+
+    max_connections: int = MAX_CONNECTIONS
+    max_connections_per_client: int = MAX_CONNECTIONS_PER_CLIENT
+    local_connection_reserve: int = LOCAL_CONNECTION_RESERVE
+    request_deadline_s: float = REQUEST_DEADLINE_S
 
     #: Wrong tokens the network may send in ``network_window_s`` (see app.web.security).
     network_wrong_tokens: int = NETWORK_WRONG_TOKENS
@@ -221,6 +263,8 @@ class WebServer:
     ) -> None:
         self.hub = hub
         self.limits = limits if limits is not None else ServerLimits()
+        if not 0 <= self.limits.local_connection_reserve < self.limits.max_connections:
+            raise ValueError("local_connection_reserve must leave other machines a connection")
         self.votebox = votebox
         self.config = config
         self.clock = clock
@@ -251,6 +295,12 @@ class WebServer:
         self._per_client: collections.Counter[str] = collections.Counter()
         self._face_keys = frozenset(client_key(a) for a in config.face_addresses)
         self._streams_lock = threading.Lock()
+        # open connections: all of them, and those of each other machine
+        self._connections = 0
+        self._connections_per_client: collections.Counter[str] = collections.Counter()
+        self._connections_lock = threading.Lock()
+        self._refused = 0  # connections refused since the last warning about it
+        self._refused_said_at: float | None = None
         self._stopping = threading.Event()
         self._urls: list[str] = []
 
@@ -287,6 +337,7 @@ class WebServer:
         """Bind, serve in a background thread, and return the base URLs."""
         if self._httpd is not None:
             raise RuntimeError("the web server is already running")
+        raise_open_file_limit(self.limits.max_connections + APP_FILES)
         try:
             httpd = _HTTPServer(
                 (self.config.host, self.config.port), _Handler, self, _family(self.config.host)
@@ -352,6 +403,12 @@ class WebServer:
     def stream_count(self) -> int:
         with self._streams_lock:
             return len(self._streams)
+
+    @property
+    def connection_count(self) -> int:
+        """Connections open now (accepted and not yet closed)."""
+        with self._connections_lock:
+            return self._connections
 
     @property
     def local_reserve(self) -> int:
@@ -471,6 +528,65 @@ class WebServer:
                 if self._per_client[key] <= 0:
                     del self._per_client[key]  # (a scan of addresses leaves nothing behind)
 
+    # ---- connections -----------------------------------------------------------------------
+
+    def _admit(self, address: str) -> str | None:
+        """Count one more connection from ``address``, or raise :class:`HttpError` (429, 503)
+        saying why not; the key to give :meth:`_release` when it closes (None: this machine).
+
+        As for streams, another machine may hold :attr:`ServerLimits.max_connections_per_client`
+        and all of them together :attr:`~ServerLimits.max_connections` less the local reserve;
+        this machine and the named faces only :attr:`~ServerLimits.max_connections`.
+        """
+        limits = self.limits
+        retry = (("Retry-After", str(STREAM_RETRY_AFTER_S)),)
+        key = None if self.is_local_client(address) else client_key(address)
+        with self._connections_lock:
+            refusal: HttpError | None = None
+            if self._connections >= limits.max_connections:
+                refusal = HttpError(503, "the robot is serving too many connections; try later")
+            elif key is not None:
+                if self._connections_per_client[key] >= limits.max_connections_per_client:
+                    refusal = HttpError(
+                        429,
+                        f"this device has {self._connections_per_client[key]} connections open "
+                        "to the robot; close some pages",
+                    )
+                elif (
+                    self._connections_per_client.total()
+                    >= limits.max_connections - limits.local_connection_reserve
+                ):
+                    refusal = HttpError(503, "too many devices are connected to the robot")
+            if refusal is None:
+                self._connections += 1
+                if key is not None:
+                    self._connections_per_client[key] += 1
+                return key
+            self._refused += 1
+            now = time.monotonic()
+            say = self._refused_said_at is None or now - self._refused_said_at >= 60.0
+            if say:
+                count, self._refused, self._refused_said_at = self._refused, 0, now
+        if say:  # (once a minute at most: a flood of refusals must not flood the journal)
+            log.warning(
+                "refused %d connection(s) since the last such warning, this one from %s: %s "
+                "(%d open)",
+                count,
+                client_key(address),
+                refusal.message,
+                self.connection_count,
+            )
+        raise HttpError(refusal.status, refusal.message, headers=retry)
+
+    def _release(self, key: str | None) -> None:
+        """A connection :meth:`_admit` counted has closed."""
+        with self._connections_lock:
+            self._connections -= 1
+            if key is not None:
+                self._connections_per_client[key] -= 1
+                if self._connections_per_client[key] <= 0:
+                    del self._connections_per_client[key]
+
     def _replay(self) -> list[Event]:
         """The latest event of each kind, oldest first, for a stream that (re)connects; an
         open question's time left is brought up to now (see :func:`refreshed_question`)."""
@@ -514,6 +630,95 @@ def check_can_serve(config: WebConfig) -> None:
         probe.close()
 
 
+def raise_open_file_limit(wanted: int) -> int:
+    """Raise this process's soft limit on open files to its hard limit; return the soft limit.
+
+    A systemd service starts with a soft limit of 1024 (the hard limit is far higher, and the
+    soft one is only kept low for programs that use select()); the server's connections are
+    bounded well under it (:data:`MAX_CONNECTIONS`), but the rest of the robot's files should
+    not depend on that margin alone. A limit below ``wanted`` (the server's connections and
+    :data:`APP_FILES`) is logged as a warning.
+    """
+    unlimited = resource.RLIM_INFINITY
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != unlimited and (hard == unlimited or soft < hard):
+        # (an unlimited hard limit, as on macOS: ask for what is wanted, which is allowed)
+        target = max(soft, wanted) if hard == unlimited else hard
+        if target > soft:
+            try:
+                resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+                soft = target
+            except (ValueError, OSError) as exc:
+                log.debug("open-file limit left at %d: %s", soft, exc)
+    if soft != unlimited and soft < wanted:
+        log.warning(
+            "the open-file limit is %d: the web server's connections and the robot's own files "
+            "want %d (LimitNOFILE= in the service unit, ulimit -n in a shell)",
+            soft,
+            wanted,
+        )
+    return int(soft)
+
+
+def _refuse_connection(sock: socket.socket, refusal: HttpError) -> None:
+    """Answer a connection that is not admitted, from the accept loop, without blocking it:
+    what the client sent so far is read and dropped (closing with unread data would reset
+    the connection, and the client could lose the answer), then a short JSON error is sent."""
+    body = to_json({"error": refusal.message})
+    lines = [
+        f"HTTP/1.1 {refusal.status} {HTTPStatus(refusal.status).phrase}",
+        "Content-Type: application/json; charset=utf-8",
+        f"Content-Length: {len(body)}",
+        *(f"{name}: {value}" for name, value in (*SECURITY_HEADERS, *refusal.headers)),
+        "Cache-Control: no-store",
+        "Connection: close",
+    ]
+    with contextlib.suppress(OSError):
+        sock.setblocking(False)
+        with contextlib.suppress(BlockingIOError, InterruptedError):
+            for _ in range(4):  # (bounded: a client that keeps sending is not waited on)
+                if not sock.recv(65536):
+                    break
+        sock.send(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body)
+
+
+class _RequestDeadline(TimeoutError):
+    """The client did not send its whole request within :attr:`ServerLimits.request_deadline_s`."""
+
+
+class _DeadlineReader(socket.SocketIO):
+    """The handler's socket reader: every read waits at most until the request's deadline
+    (:attr:`_Handler.deadline`), so a request trickled in byte by byte ends there too."""
+
+    def __init__(self, sock: socket.socket, handler: _Handler) -> None:
+        super().__init__(sock, "rb")
+        self._handler = handler
+
+    def readinto(self, buffer: Any) -> int | None:
+        handler = self._handler
+        deadline = handler.deadline
+        if deadline is None:
+            return super().readinto(buffer)
+        left = deadline - time.monotonic()
+        if left <= 0:
+            handler.deadline_passed = True
+            raise _RequestDeadline("the request did not arrive in time")
+        sock = self._sock  # type: ignore[attr-defined]
+        sock.settimeout(min(left, handler.timeout))
+        try:
+            got = super().readinto(buffer)
+        except TimeoutError:
+            if time.monotonic() >= deadline:
+                handler.deadline_passed = True
+                raise _RequestDeadline("the request did not arrive in time") from None
+            raise
+        finally:
+            sock.settimeout(handler.timeout)
+        if got:
+            handler.request_bytes += got
+        return got
+
+
 def _family(host: str) -> socket.AddressFamily:
     return socket.AF_INET6 if ":" in host else socket.AF_INET
 
@@ -534,7 +739,47 @@ class _HTTPServer(http.server.ThreadingHTTPServer):
     ) -> None:
         self.app = app
         self.address_family = family
+        self._out_of_files_said_at: float | None = None
         super().__init__(address, handler)
+
+    def get_request(self) -> tuple[socket.socket, Any]:
+        """accept(), but out of descriptors (or memory) it waits :data:`ACCEPT_BACKOFF_S`
+        before the loop tries again, instead of spinning on a socket that stays readable."""
+        try:
+            return super().get_request()
+        except OSError as exc:
+            if exc.errno in _OUT_OF_RESOURCES:
+                now = time.monotonic()
+                if self._out_of_files_said_at is None or now - self._out_of_files_said_at >= 60:
+                    self._out_of_files_said_at = now
+                    log.warning("the web server cannot accept a connection: %s", exc)
+                self.app._stopping.wait(ACCEPT_BACKOFF_S)
+            raise
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        """Count the connection (or refuse it at once, see :meth:`WebServer._admit`) and serve
+        it in a thread of its own, which frees its count when it ends."""
+        try:
+            key = self.app._admit(client_address[0])
+        except HttpError as refusal:
+            _refuse_connection(request, refusal)
+            self.shutdown_request(request)
+            return
+        thread = threading.Thread(
+            target=self._serve, args=(request, client_address, key), name="affecta-web-client"
+        )
+        thread.daemon = True
+        try:
+            thread.start()
+        except BaseException:
+            self.app._release(key)
+            raise
+
+    def _serve(self, request: Any, client_address: Any, key: str | None) -> None:
+        try:
+            self.process_request_thread(request, client_address)
+        finally:
+            self.app._release(key)
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):
@@ -544,14 +789,46 @@ class _Handler(http.server.BaseHTTPRequestHandler):
     raw_requestline: bytes  # (set by the base class; typeshed does not declare it)
     server_version = "affecta-web"
     sys_version = ""
-    #: Socket timeout: a client that stops sending (or reading) is dropped after this long.
+    #: Socket timeout: a client that stops reading is dropped after this long (one that stops
+    #: sending, at its request's deadline: :attr:`ServerLimits.request_deadline_s`).
     timeout = 10
+    #: When the request being read must have arrived (None once it has been handled).
+    deadline: float | None = None
+    #: Whether reading the request ran past its deadline.
+    deadline_passed = False
+    #: Bytes read from the socket for the request being read.
+    request_bytes = 0
 
     # ---- plumbing --------------------------------------------------------------------------
 
     @property
     def app(self) -> WebServer:
         return self.server.app
+
+    def setup(self) -> None:
+        """The base class's setup, but requests are read through a :class:`_DeadlineReader`."""
+        super().setup()
+        self.rfile.close()  # (the base class's reader; the socket stays open)
+        self.rfile = io.BufferedReader(_DeadlineReader(self.connection, self))
+
+    def handle_one_request(self) -> None:
+        """One request, read within its deadline; one that misses it is answered 408 (or, if
+        nothing of it came, as on an idle kept-alive connection, closed without a word)."""
+        self.deadline = time.monotonic() + self.app.limits.request_deadline_s
+        self.deadline_passed = False
+        self.request_bytes = 0
+        # (what a 408 sent before the request line was read needs; parse_request sets them)
+        self.command, self.requestline = "", ""
+        self.request_version = self.default_request_version
+        try:
+            super().handle_one_request()
+        finally:
+            self.deadline = None
+        if self.deadline_passed:
+            self.close_connection = True
+            if self.request_bytes:
+                seconds = self.app.limits.request_deadline_s
+                self.send_error(408, f"the request did not arrive within {seconds:g} s")
 
     def log_message(self, format: str, *args: Any) -> None:
         log.debug("%s %s", self.address_string(), format % args)
