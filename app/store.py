@@ -913,6 +913,26 @@ class Store:
         if no run says (a store from before runs recorded it)."""
         return self._latest_run_entry("behavior_table")
 
+    def behavior_tables(self) -> list[tuple[int, dict[str, Any]]]:
+        """Each behaviour table the runs showed, as (the first run that showed it, its
+        record), oldest first: a new entry wherever a run's behaviours differ from the run
+        before's (``--accept-changed-behaviors``). Runs from before tables were recorded are
+        left out."""
+        out: list[tuple[int, dict[str, Any]]] = []
+        last: list[Any] | None = None
+        for run_id, text in self._query("SELECT id, config FROM runs ORDER BY id"):
+            try:
+                entry = json.loads(text).get("behavior_table")
+            except (ValueError, AttributeError):
+                continue
+            if not isinstance(entry, dict) or not isinstance(entry.get("behaviors"), list):
+                continue
+            digests = [b.get("digest") if isinstance(b, dict) else None for b in entry["behaviors"]]
+            if digests != last:
+                out.append((int(run_id), entry))
+                last = digests
+        return out
+
     def _latest_run_entry(self, key: str) -> dict[str, Any] | None:
         """The newest run's ``key`` entry of its recorded config that is a table."""
         for (text,) in self._query("SELECT config FROM runs ORDER BY id DESC"):

@@ -137,6 +137,11 @@ def test_votes_given_under_one_table_are_not_mixed_with_another_s_without_a_word
     assert _runs(state) == 2
     assert _simulate(second, state) == 0  # (compared with the accepted table now)
     assert _simulate(first, state) == 2  # (and going back is a change again)
+    # the report says that its counts pool the two tables' votes
+    assert main(["report", "--state", str(state), "--out", str(tmp_path / "report")]) == 0
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "The votes were given under 2 behaviour tables" in text
+    assert f"from run 2 ({tuned}) 2 lively showed otherwise" in text
 
 
 def test_a_table_change_before_any_vote_mixes_nothing_and_is_not_refused(tmp_path):

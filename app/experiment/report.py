@@ -16,6 +16,7 @@ from the same dictionaries that go to ``summary.json``, so the two never disagre
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import math
@@ -603,6 +604,7 @@ def write_store_report(
             )
             totals = store.totals()
             missing = missing_in_store(store.missing_by_run())
+            tables = store.behavior_tables()
         summary: dict[str, Any] = {
             "state_dir": str(state_dir),
             "rooms": {
@@ -622,6 +624,10 @@ def write_store_report(
             "votes": totals.votes,
             "interrupted": totals.interrupted,
             "missing": missing,
+            "behavior_tables": [
+                {"from_run": run, "source": t.get("source"), "behaviors": t["behaviors"]}
+                for run, t in tables
+            ],
             "figures": written,
         }
         if validation_votes is not None:
@@ -638,6 +644,28 @@ def write_store_report(
             encoding="utf-8",
         )
     return summary
+
+
+def _tables_changed(tables: Sequence[Mapping[str, Any]]) -> list[str]:
+    """A paragraph when the votes were given under more than one behaviour table (runs
+    started with ``--accept-changed-behaviors``): the counts below pool them."""
+    if len(tables) < 2:
+        return []
+    parts = []
+    for before, after in itertools.pairwise(tables):
+        changed = [
+            f"{i} {b.get('name')}"
+            for i, (a, b) in enumerate(zip(before["behaviors"], after["behaviors"], strict=False))
+            if a.get("digest") != b.get("digest")
+        ]
+        parts.append(
+            f"from run {after['from_run']} ({after.get('source')}) "
+            f"{', '.join(changed) or 'none'} showed otherwise"
+        )
+    return [
+        f"\nThe votes were given under {len(tables)} behaviour tables, and every count below "
+        f"pools them: {'; '.join(parts)}."
+    ]
 
 
 def store_markdown(
@@ -665,6 +693,7 @@ def store_markdown(
             "by the other attributes."
             for dim, n in (summary.get("missing") or {}).items()
         ),
+        *_tables_changed(summary.get("behavior_tables") or []),
         "",
         "## Best and worst behaviour per room",
         "",
