@@ -619,7 +619,7 @@ def check_behavior_table(config: Config, cli_state: str | None = None) -> Check:
         if path.exists() and path.stat().st_size > 0:
             with Store.open(path, create=False, readonly=True) as store:
                 check_behaviors_like_before(
-                    table, store.latest_behavior_table(), store.totals().votes, accept=False
+                    table, store.latest_behavior_table(), store.votes_held(), accept=False
                 )
     except BehaviorsChangedError as exc:
         return Check(name, False, str(exc), "as it says")
@@ -647,7 +647,7 @@ def check_trees(config: Config) -> Check:
 def check_plugins(config: Config) -> Check:
     """Every attribute plugin loads, and the config's ``[attributes.NAME]`` sections match."""
     from app.config import ConfigError
-    from app.plugins import SETTINGS_MISSING, load_plugins
+    from app.plugins import DISABLE_PLUGINS_ENV, SETTINGS_MISSING, load_plugins
 
     name = "plugins"
     try:  # (a section no plugin claims is the stored map check's to judge: it may be fine)
@@ -671,9 +671,12 @@ def check_plugins(config: Config) -> Check:
             + "reinstall or upgrade the plugin (pip install -U NAME in the venv), or uninstall "
             "it; `affecta plugins` shows the details",
         )
-    return Check(
-        name, True, f"{len(plugins.plugins)} plugin(s) loaded; attributes measured: {enabled}"
-    )
+    loaded = [p for p in plugins.plugins if p.loaded]
+    off = sorted(p.name for p in plugins.plugins if p.disabled)
+    detail = f"{len(loaded)} plugin(s) loaded; attributes measured: {enabled}"
+    if off:  # (a variable left in a unit's Environment= must not go unnoticed)
+        detail += f"; warning: {', '.join(off)} disabled by ${DISABLE_PLUGINS_ENV}"
+    return Check(name, True, detail)
 
 
 # --------------------------------------------------------------------------------------------

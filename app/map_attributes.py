@@ -454,6 +454,8 @@ def extend_store(
             raise StoreError(f"the store {src} holds no map yet: nothing to extend")
         cm = store.latest_map()
         measured = dict(store.latest_measured() or {})
+        table = store.latest_behavior_table()
+        votes = store.votes_held()
     extended = cm
     for i, a in enumerate(adding):
         at = insertion_index(extended.attributes, a.map_dimensions, expected)
@@ -477,6 +479,9 @@ def extend_store(
                 # how the kept dimensions were measured, and the new ones will be: the next run
                 # checks their bounds against these, as it would in the old directory
                 "measured": {**measured, **measured_record(adding, None)},
+                # what the map's copied votes were given for: the next run is held to it
+                **({"behavior_table": table} if table is not None else {}),
+                "votes_carried": votes,
             },
         )
         out.add_snapshot(extended)

@@ -539,21 +539,27 @@ class Runtime:
             previous = store.latest_measured() if store.has_map() else None
             check_measured_like_before(attributes, previous, state)
             totals = store.totals()
-            changed = check_behaviors_like_before(
-                table, store.latest_behavior_table(), totals.votes, accept=accept_changed_behaviors
-            )
-            if changed:
-                log.warning(
-                    "behaviour table %s shows %s otherwise than the store's %d votes were "
-                    "given for; accepted, their votes now count together",
-                    table.source,
-                    ", ".join(changed),
-                    totals.votes,
+            shown_before = store.latest_behavior_table()
+            if mode != "explore":  # (exploring shows no behaviour: it mixes no vote)
+                held = store.votes_held()
+                changed = check_behaviors_like_before(
+                    table, shown_before, held, accept=accept_changed_behaviors
                 )
+                if changed:
+                    log.warning(
+                        "behaviour table %s shows %s otherwise than the store's %d votes were "
+                        "given for; accepted, their votes now count together",
+                        table.source,
+                        ", ".join(changed),
+                        held,
+                    )
             record = {
                 **config_to_dict(config),
                 "measured": measured_record(attributes, previous),
-                "behavior_table": table.record(),
+                # (an exploring run keeps the table the votes were given under: it showed none)
+                "behavior_table": (
+                    shown_before if mode == "explore" and shown_before else table.record()
+                ),
             }
             resumed = Counts(totals.measurements, totals.interactions, totals.votes)
             transitions = None

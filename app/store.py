@@ -913,6 +913,20 @@ class Store:
         if no run says (a store from before runs recorded it)."""
         return self._latest_run_entry("behavior_table")
 
+    def votes_held(self) -> int:
+        """Votes the store's map rests on: its own, and those of the store ``map extend``
+        copied the map from (its interactions stay there, but the map carries their votes;
+        the extend run records how many)."""
+        carried = 0
+        for (text,) in self._query("SELECT config FROM runs WHERE mode = 'extend'"):
+            try:
+                value = json.loads(text).get("votes_carried")
+            except (ValueError, AttributeError):
+                continue
+            if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+                carried += value
+        return self.totals().votes + carried
+
     def behavior_tables(self) -> list[tuple[int, dict[str, Any]]]:
         """Each behaviour table the runs showed, as (the first run that showed it, its
         record), oldest first: a new entry wherever a run's behaviours differ from the run

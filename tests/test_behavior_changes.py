@@ -180,3 +180,42 @@ def test_doctor_says_what_run_would_refuse(tmp_path, monkeypatch):
                 store.totals().votes,
                 accept=False,
             )
+
+
+def test_a_map_extended_into_a_new_directory_keeps_its_votes_behaviours(tmp_path, capsys):
+    """``map extend`` copies the map, votes and all, into a store with no interactions: a
+    changed table there went on unrefused, the old votes mixing with the new shows."""
+    (tmp_path / "first").mkdir()
+    (tmp_path / "second").mkdir()
+    first = _config(tmp_path / "first", _table_file(tmp_path / "first"))
+    old, new = tmp_path / "old", tmp_path / "new"
+    assert _simulate(first, old) == 0
+    with_audio = tmp_path / "first" / "audio.toml"
+    with_audio.write_text(first.read_text().replace(
+        "[attributes.audio_level]\nenabled = false\n", ""), encoding="utf-8")  # fmt: skip
+    assert main(["map", "extend", "--config", str(with_audio), "--state", str(old),
+                 "--attribute", "audio_level", "--to", str(new), "--fill", "0.5"]) == 0  # fmt: skip
+    capsys.readouterr()
+    tuned = _table_file(tmp_path / "second", "speed_mm_s = 180", "speed_mm_s = 200")
+    second = _config(tmp_path / "second", tuned)
+    second.write_text(second.read_text().replace(
+        "[attributes.audio_level]\nenabled = false\n", ""), encoding="utf-8")  # fmt: skip
+    assert _simulate(second, new) == 2
+    err = capsys.readouterr().err
+    assert "votes were given for other behaviours" in err and "2 lively" in err
+    with Store.open(store_path(old), create=False, readonly=True) as store:
+        assert f"the store's {store.totals().votes} votes" in err
+
+
+def test_exploring_with_another_table_is_not_refused_and_keeps_the_votes_table(tmp_path):
+    """Exploring shows no behaviour, so it mixes no vote; but it must not record its own
+    table either, or the next training run would be compared with that and let through."""
+    (tmp_path / "first").mkdir()
+    (tmp_path / "second").mkdir()
+    state = tmp_path / "state"
+    first = _config(tmp_path / "first", _table_file(tmp_path / "first"))
+    assert _simulate(first, state) == 0
+    tuned = _table_file(tmp_path / "second", "speed_mm_s = 180", "speed_mm_s = 200")
+    second = _config(tmp_path / "second", tuned)
+    assert _simulate(second, state, "--mode", "explore") == 0
+    assert _simulate(second, state) == 2  # (training with it is still a change)
