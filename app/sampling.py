@@ -66,7 +66,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.clock import Clock
-from app.stopping import StartupStop
+from app.stopping import is_interrupt
 
 log = logging.getLogger(__name__)
 
@@ -113,21 +113,6 @@ class SamplerError(ValueError):
 
 # --------------------------------------------------------------------------------------------
 # A plugin's exceptions and values, as the app's messages show them
-
-
-def is_interrupt(exc: BaseException) -> bool:
-    """Whether ``exc``, out of a plugin's code, is someone stopping the app (to pass on) rather
-    than the plugin failing (to contain).
-
-    A stop arrives as an exception raised from a signal handler in whatever code is running,
-    a plugin's as much as the app's: Ctrl-C and the loop's SIGINT/SIGTERM handler raise
-    :class:`KeyboardInterrupt` (:class:`app.runtime.StuckTick` for a tick stuck in a plugin),
-    and while a command starts (the plugins loading) SIGTERM raises
-    :class:`~app.stopping.StartupStop`. Anything else, ``asyncio.CancelledError``,
-    ``GeneratorExit``, a plugin's own ``sys.exit()``, is the plugin's failure: a plugin must
-    not be able to end the app, and a user must always be able to.
-    """
-    return isinstance(exc, KeyboardInterrupt | StartupStop)
 
 
 def exception_text(exc: BaseException, limit: int = TEXT_LIMIT) -> str:

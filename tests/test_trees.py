@@ -143,3 +143,28 @@ def test_two_behaviours_with_their_own_names_both_run_each_round(tmp_path, speec
         rt.close()
     assert said.count("Let me think about the room.") >= 2
     assert said.count("I have written that down.") >= 2
+
+
+def test_sigterm_while_a_tree_factory_imports_is_a_stop_not_a_config_error(
+    tmp_path, monkeypatch, capsys
+):
+    """SIGTERM while a command starts raises StartupStop (a SystemExit) wherever the code
+    is, a [tree] factory's import included; taken for the factory's own sys.exit(), it ended
+    `affecta simulate` with exit 2 and a config error instead of 143."""
+    import sys
+
+    from app.cli import main
+
+    (tmp_path / "stopped_tree.py").write_text(
+        "import os, signal\nos.kill(os.getpid(), signal.SIGTERM)  # (systemctl stop, now)\n"
+        "def make(config, mode):\n    raise AssertionError('never built')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "stopped_tree", raising=False)
+    config = tmp_path / "affecta.toml"
+    config.write_text('[tree]\nfactory = "stopped_tree:make"\n')
+    with pytest.raises(SystemExit) as stopped:
+        main(["simulate", "--config", str(config), "--state", str(tmp_path / "state"),
+              "--minutes", "1", "--no-web", "--quiet"])  # fmt: skip
+    assert stopped.value.code == 143
+    assert "tree.factory" not in capsys.readouterr().err

@@ -34,6 +34,7 @@ import py_trees
 
 from app import modes
 from app.config import Config
+from app.stopping import is_interrupt
 from behaviors.common import FinishRound, Step
 from behaviors.safety import SafetyGuard
 from trees.factory import check_unique_names, create_tree
@@ -93,6 +94,8 @@ def load_factory(spec: str) -> TreeFactory:
     try:
         module = importlib.import_module(module_name)
     except (Exception, SystemExit) as exc:  # (ImportError, whatever it raised, a sys.exit())
+        if is_interrupt(exc):  # (SIGTERM while starting: a stop, not the factory's fault)
+            raise
         raise TreeError(f"{where}: cannot import {module_name}: {_said(exc)}") from exc
     factory: Any = module
     for part in attribute.split("."):
@@ -118,6 +121,8 @@ def build_tree(config: Config, mode: str) -> py_trees.behaviour.Behaviour:
     except TreeError:
         raise
     except (Exception, SystemExit) as exc:  # (a sys.exit() must not end the app silently)
+        if is_interrupt(exc):
+            raise
         raise TreeError(f"{where}: {_said(exc)}") from exc
     if not isinstance(root, py_trees.behaviour.Behaviour):
         raise TreeError(f"{where}: returned {type(root).__name__}, not a py_trees behaviour")
