@@ -13,7 +13,7 @@ Built-ins are not wired in by any other path, so they exercise exactly what an e
 does.
 
 A broken plugin never stops the app: an import error, a hook that raises (anything but a
-Ctrl-C or SIGTERM, :func:`app.sampling.is_interrupt`) or returns the wrong thing, a hook
+Ctrl-C or SIGTERM, :func:`app.stopping.is_interrupt`) or returns the wrong thing, a hook
 refusing its settings while the config gives none (a required one missing), a sampler that
 breaks the protocol, a plugin or attribute name that is already taken, each is logged with
 the plugin's name, recorded in :attr:`PluginInfo.errors` (``affecta plugins`` shows it) and
@@ -55,11 +55,11 @@ from app.sampling import (
     describe_exception,
     exception_text,
     expand_bounds,
-    is_interrupt,
     map_dimensions,
     map_weights,
     short_repr,
 )
+from app.stopping import is_interrupt
 
 log = logging.getLogger(__name__)
 
@@ -196,8 +196,21 @@ class Plugins:
 
 
 def disabled_plugins() -> frozenset[str]:
-    """The plugin names :data:`DISABLE_PLUGINS_ENV` sets aside."""
-    return frozenset(re.split(r"[\s,]+", os.environ.get(DISABLE_PLUGINS_ENV, "").strip())) - {""}
+    """The plugin or distribution names :data:`DISABLE_PLUGINS_ENV` sets aside, each as
+    :func:`_plain` makes it."""
+    names = re.split(r"[\s,]+", os.environ.get(DISABLE_PLUGINS_ENV, "").strip())
+    return frozenset(_plain(n) for n in names if n)
+
+
+def _plain(name: str) -> str:
+    """A name as it is matched against the disable list: case and ``-`` / ``_`` do not count
+    (``affecta-light-level`` is the distribution of plugin ``light_level``; people type
+    either, and both ways)."""
+    return name.strip().lower().replace("-", "_")
+
+
+def _is_disabled(disabled: frozenset[str], *names: str) -> bool:
+    return any(_plain(n) in disabled for n in names)
 
 
 def autoload_enabled() -> bool:
@@ -230,7 +243,7 @@ def _builtin_candidates(
     out = []
     for name, module in builtins:
         c = _Candidate(name, __version__, BUILTIN_SOURCE, module)
-        if name in disabled:
+        if _is_disabled(disabled, name):
             c.disabled = True
             out.append(c)
             continue
@@ -266,7 +279,7 @@ def _entry_point_candidates(disabled: frozenset[str] = frozenset()) -> list[_Can
             _distribution_name(ep),
             ep.value,
         )
-        if ep.name in disabled:
+        if _is_disabled(disabled, ep.name, c.source):
             c.disabled = True
         elif ep.name in claimed_twice:
             c.error = claimed_twice[ep.name]
@@ -378,6 +391,14 @@ def load_plugins(
         # (each import names itself if interrupted)
         candidates += _entry_point_candidates(disabled)
     candidates += _code_candidates(extra)
+    unknown = disabled - {_plain(n) for c in candidates for n in (c.name, c.source)}
+    if unknown:  # (a typo would set nothing aside, and the hang it was for come back)
+        log.warning(
+            "$%s names %s, which no plugin or distribution is called; the plugins are: %s",
+            DISABLE_PLUGINS_ENV,
+            ", ".join(sorted(unknown)),
+            ", ".join(c.name for c in candidates) or "(none)",
+        )
 
     pm = make_manager()
     infos: list[PluginInfo] = []
@@ -668,19 +689,25 @@ def _check_config(
     """ConfigError for a section naming an attribute no plugin provides; such sections are
     returned instead while some plugin has errors (they may be its) or with ``keep`` (the
     caller checks them against a stored map: :meth:`Plugins.check_sections`)."""
-    failed = [p.name for p in infos if not p.loaded or p.errors]
+    broken = [p.name for p in infos if p.broken]  # (one of these may be the section's)
+    off = [p.name for p in infos if p.disabled]
+    whose = "; ".join(
+        [
+            *([f"plugins with errors: {', '.join(broken)}"] if broken else []),
+            *([f"disabled by ${DISABLE_PLUGINS_ENV}: {', '.join(off)}"] if off else []),
+        ]
+    )
     unclaimed = []
     for name in config.attributes:
         if name in attributes:
             continue
-        if keep or failed:
-            if failed:
+        if keep or whose:
+            if whose:
                 log.warning(
-                    "%s: attributes.%s: no plugin provides it; plugins with errors: %s, so it "
-                    "may be one of theirs",
+                    "%s: attributes.%s: no plugin provides it; %s, so it may be one of theirs",
                     config.source,
                     name,
-                    ", ".join(failed),
+                    whose,
                 )
             unclaimed.append(name)
             continue

@@ -33,6 +33,7 @@ from typing import Any
 from app import hookimpl
 from app.clock import Clock
 from app.config import Config
+from app.hardware.oi import WHEEL_BASE_MM
 from app.hardware.roomba import MotionRefused
 
 log = logging.getLogger(__name__)
@@ -83,7 +84,7 @@ class TimeOfDrive:
         #: Readings are (0, limit) seconds.
         self.bounds = (0.0, self.time_limit_s)
         #: Worst case: every attempt runs to the limit, with its back-off and a half turn.
-        turn_s = math.pi / (2 * turn_mm_s / 235.0)
+        turn_s = math.pi / (2 * turn_mm_s / WHEEL_BASE_MM)
         worst = max_attempts * (self.time_limit_s + self.reverse_s + turn_s + 1.0)
         self.budget_s = float(math.ceil(worst / 10) * 10)
         self._rng = random.Random(seed)
@@ -160,7 +161,7 @@ class TimeOfDrive:
         self._turn_from = self._base.angle_deg
         self._turn_by = degrees
         assert self._clock is not None
-        rate = 2 * self.turn_mm_s / 235.0  # rad/s of a turn in place
+        rate = 2 * self.turn_mm_s / WHEEL_BASE_MM  # rad/s of a turn in place
         self._turn_until = self._clock.now() + abs(math.radians(degrees)) / rate * 2 + 1.0
 
     def _turn(self, now: float) -> None:

@@ -804,3 +804,27 @@ def test_a_wrapper_hook_is_refused_with_why_not_taken_for_a_generator(kind):
     assert info.broken
     assert info.errors[0].startswith("affecta_attributes is a wrapper")
     assert "generator" not in info.errors[0]
+
+
+def test_the_disable_list_takes_distribution_names_any_case_and_says_what_it_does_not_know(
+    site, monkeypatch, caplog
+):
+    """People type the distribution (``affecta-thing``) or the name in another case; a
+    name that matches nothing set nothing aside, silently, and the hang came back."""
+    from app import doctor
+    from app.config import Config
+    from app.plugins import DISABLE_PLUGINS_ENV
+
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "0")
+    site("affecta-thing", "affecta_thing", sampler_source("thing_size"))
+    monkeypatch.setenv(DISABLE_PLUGINS_ENV, "affecta-thing,Time-Of-Drive,tiem_of_drive")
+    with caplog.at_level("WARNING", logger="app.plugins"):
+        plugins = load_plugins(autoload=True)
+    assert {p.name for p in plugins.plugins if p.disabled} == {"affecta_thing", "time_of_drive"}
+    (said,) = [r.getMessage() for r in caplog.records if DISABLE_PLUGINS_ENV in r.getMessage()]
+    assert "names tiem_of_drive, which no plugin or distribution is called" in said
+    check = doctor.check_plugins(Config())
+    assert check.ok
+    assert f"warning: affecta_thing, time_of_drive disabled by ${DISABLE_PLUGINS_ENV}" in (
+        check.detail
+    )

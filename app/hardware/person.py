@@ -227,7 +227,7 @@ class HaarPersonDetector:
 
         That result may be older than this call, by as long as nobody asked: with
         ``threaded=True`` the look just started is not finished yet, and between looks the
-        cache answers. Its ``time`` (when its frame was taken) says; a caller that needs
+        cache answers. Its ``time`` (when the look at its frame began) says; a caller that needs
         someone there now ignores results from before it began to wait (as
         :class:`behaviors.person.WaitForPerson` does).
         """
