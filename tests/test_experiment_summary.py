@@ -195,3 +195,29 @@ def test_the_maps_pick_ignores_nodes_without_votes_and_breaks_ties_low():
     assert map_best({None: 9, 3: 2, 1: 2}) == 1
     assert map_best({None: 4}) is None
     assert map_best({2: 5, 0: 0}) == 2
+
+
+def test_a_room_whose_behaviours_tie_names_no_worst_rather_than_the_best_again(tmp_path):
+    """1, 2 and 3 each won half their votes: best and worst were both 3 (more votes)."""
+    from app.clock import VirtualClock
+    from app.context_map import ContextMap
+    from app.memory import Memory
+
+    store = Store.open(tmp_path / "affecta.db")
+    memory = Memory.open(
+        store,
+        new_map_factory=lambda: ContextMap(n_attributes=1, attributes=("tod",), seed=1),
+        run_id=store.start_run(mode="train", config={}),
+        clock=VirtualClock(),
+        snapshot_every=50,
+    )
+    for first, second, winner in [(1, 2, 1), (2, 3, 2), (3, 1, 3), (1, 2, 2), (2, 3, 3),
+                                  (3, 1, 1), (3, 2, 3), (3, 2, 2)]:  # fmt: skip
+        memory.record_interaction((0, 0), (first, second), winner, source="sim",
+                                  strategy="uniform", room="Lab A")  # fmt: skip
+    stats = room_stats(store, "Lab A")
+    memory.close()
+    store.close()
+    fitness = [f for f in stats.fitness if f is not None]
+    assert len(fitness) == 3 and len(set(fitness)) == 1  # (the tie the test is about)
+    assert stats.best is not None and stats.worst is None

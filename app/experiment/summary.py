@@ -106,7 +106,8 @@ def room_stats(store: Store, room: str, n_behaviors: int = 4) -> RoomStats:
 
     Best follows :func:`app.run_summary.best_per_room` (highest fitness; ties: more votes,
     then the lower intensity); worst is the lowest fitness (ties: more votes, then the higher
-    intensity).
+    intensity), and None when that ties with the best: it would name the best behaviour
+    worst as well.
     """
     shown = [0] * n_behaviors
     votes = [0] * n_behaviors
@@ -122,6 +123,9 @@ def room_stats(store: Store, room: str, n_behaviors: int = 4) -> RoomStats:
     best = next((b.behavior for b in best_per_room(counts) if b.room == room), None)
     voted = [b for b in range(n_behaviors) if votes[b]]
     worst = min(voted, key=lambda b: (wins[b] / votes[b], -votes[b], -b)) if voted else None
+    if worst is not None and best is not None and votes[best]:
+        # (every behaviour voted on ties with the best: none is worst)
+        worst = None if wins[worst] / votes[worst] >= wins[best] / votes[best] else worst
     return RoomStats(
         room=room,
         shown=tuple(shown),
