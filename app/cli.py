@@ -115,6 +115,24 @@ def participant_label(text: str) -> str:
     return label
 
 
+def room_label_arg(text: str) -> str:
+    """argparse ``type`` of ``run --room``: a label for the room, 1 to :data:`MAX_LABEL`
+    printable characters with no spaces at its ends, and no ``|`` (report.md's tables): an
+    empty one printed as a blank room, and " Lab A" was another room than "Lab A"."""
+    from app.run_summary import UNKNOWN_ROOM
+
+    label = text.strip()
+    if not label or len(label) > MAX_LABEL or not label.isprintable() or "|" in label:
+        raise argparse.ArgumentTypeError(
+            f"a room label is 1 to {MAX_LABEL} printable characters without '|', not {text!r}"
+        )
+    if label == UNKNOWN_ROOM:  # (reports count the votes recorded with no room under it)
+        raise argparse.ArgumentTypeError(
+            f"{UNKNOWN_ROOM!r} is what reports call a room nobody labelled; choose another"
+        )
+    return label
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but usage errors exit with status 2 through one ``affecta:`` line."""
 

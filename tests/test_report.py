@@ -492,3 +492,21 @@ def test_the_report_names_the_behaviours_as_the_robots_table_does(state, tmp_pat
     assert "best behaviour" in (said := capsys.readouterr().out) and (
         " calm " in said or " soft " in said or " bouncy " in said or " wild " in said
     )
+
+
+def test_a_stored_room_label_with_a_bar_does_not_split_the_reports_tables(state, tmp_path):
+    """Labels are checked now, but a store from before may hold one with a ``|``."""
+    import shutil
+    import sqlite3
+
+    copy = tmp_path / "bar"
+    shutil.copytree(state, copy)
+    with sqlite3.connect(store_path(copy)) as db:
+        db.execute("UPDATE interactions SET room = 'Room | B'")
+        db.execute("UPDATE measurements SET room = 'Room | B'")
+    db.close()
+    out = tmp_path / "out"
+    assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    lines = (out / "report.md").read_text().splitlines()
+    rows = [r for r in lines if r.startswith("|") and "Room" in r]
+    assert rows and all(r.startswith("| Room \\| B |") for r in rows)

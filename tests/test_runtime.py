@@ -676,6 +676,28 @@ def test_a_participant_label_that_is_not_a_code_is_refused(bad, capsys):
     assert "a participant label is 1 to 64 printable characters" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("bad", "said"),
+    [
+        ("", "a room label is 1 to 64 printable characters"),
+        ("   ", "a room label is 1 to 64 printable characters"),
+        ("Room | B", "without '|'"),  # (split report.md's table rows)
+        ("Lab\nA", "a room label is 1 to 64 printable characters"),
+        ("unknown", "what reports call a room nobody labelled"),
+    ],
+)
+def test_a_room_label_that_would_not_name_one_room_is_refused(bad, said, capsys):
+    """``--room ""`` printed a blank room, " Lab A" was another room than "Lab A", a ``|``
+    broke the report's tables, and "unknown" merged with the votes recorded with no room."""
+    from app.cli import main, room_label_arg
+
+    with pytest.raises(SystemExit) as refused:
+        main(["run", "--room", bad])
+    assert refused.value.code == 2
+    assert said in capsys.readouterr().err
+    assert room_label_arg("  Lab A ") == "Lab A"  # (one room, however it is typed)
+
+
 def test_run_counts_are_this_runs_and_counts_the_stores(tmp_path):
     """The end-of-run line of one participant's run says what that run added."""
     rt = open_runtime(tmp_path, "train", seed=2)

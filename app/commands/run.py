@@ -11,7 +11,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.cli import UserError, add_config_option, add_state_option, participant_label
+from app.cli import (
+    UserError,
+    add_config_option,
+    add_state_option,
+    participant_label,
+    room_label_arg,
+)
 from app.commands._common import (
     StartupSignals,
     add_accept_changed_behaviors_option,
@@ -27,7 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_option(p)
     add_state_option(p)
     p.add_argument("--mode", choices=MODES, default="train", help="which tree (default: train)")
-    p.add_argument("--room", help="a label for the room the robot is in (kept with every vote)")
+    p.add_argument(
+        "--room",
+        type=room_label_arg,
+        metavar="LABEL",
+        help="a label for the room the robot is in (kept with every vote)",
+    )
     p.add_argument(
         "--participant",
         type=participant_label,

@@ -52,11 +52,17 @@ def _status(args: argparse.Namespace) -> int:
     print(format_summary(data, _labels(args)))
     rows = data["vote_counts"]
     if rows:
-        print(f"{'room':<8}{'behaviour':>10}{'shown':>7}{'votes':>7}{'wins':>6}{'fitness':>9}")
-        for r in rows:
+        from app.run_summary import room_label
+
+        rooms = [room_label(r["room"]) for r in rows]  # (as report.md names them)
+        width = max(8, *(len(room) + 1 for room in rooms))
+        print(
+            f"{'room':<{width}}{'behaviour':>10}{'shown':>7}{'votes':>7}{'wins':>6}{'fitness':>9}"
+        )
+        for room, r in zip(rooms, rows, strict=True):
             fit = "-" if r["fitness"] is None else f"{r['fitness']:.0%}"
             print(
-                f"{r['room'] or '?':<8}{r['behavior']:>10}{r['shown']:>7}{r['votes']:>7}"
+                f"{room:<{width}}{r['behavior']:>10}{r['shown']:>7}{r['votes']:>7}"
                 f"{r['wins']:>6}{fit:>9}"
             )
     return 0

@@ -66,6 +66,12 @@ def behaviour_names(config: Config | None = None) -> dict[int, str]:
     return {b: table[b].name for b in range(len(table))}
 
 
+def _cell(text: str) -> str:
+    """A stored label in a markdown table cell: a ``|`` in it (a store from before labels
+    were checked) would split the row."""
+    return text.replace("|", "\\|")
+
+
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f}%"
 
@@ -226,7 +232,7 @@ def _room_table(stats: Sequence[RoomStats], labels: Mapping[int, str]) -> list[s
             mark = " **best**" if b == s.best else (" *worst*" if b == s.worst else "")
             name = f"{b} {labels.get(b, '')}".strip()
             lines.append(
-                f"| {s.room} | {name}{mark} | {s.shown[b]} | {s.votes[b]} | {s.wins[b]} | "
+                f"| {_cell(s.room)} | {name}{mark} | {s.shown[b]} | {s.votes[b]} | {s.wins[b]} | "
                 f"{_pct(s.fitness[b])} | {ci_text} |"
             )
     return lines
@@ -704,7 +710,8 @@ def store_markdown(
         best = "—" if s.best is None else f"{s.best} ({_pct(s.fitness[s.best])})"
         worst = "—" if s.worst is None else f"{s.worst} ({_pct(s.fitness[s.worst])})"
         learned = map_pick_cell(summary["rooms"][s.room].get("map"))
-        lines.append(f"| {s.room} | {best} | {worst} | {s.voted} | {s.measurements} | {learned} |")
+        room = _cell(s.room)
+        lines.append(f"| {room} | {best} | {worst} | {s.voted} | {s.measurements} | {learned} |")
     lines += [
         "",
         "The paper found 2 best (73%) and 0 worst (20%) in its 6x5 m room, 1 best (66.7%) and "
