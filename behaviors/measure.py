@@ -27,10 +27,13 @@ log = logging.getLogger(__name__)
 #: A sampler poll slower than this (wall seconds) is remembered (``last_poll``): what a slow
 #: tick is blamed on.
 SLOW_POLL_S = 0.05
-#: A poll longer than this share of the tick period is warned about (the loop cannot keep its
-#: rate, and nothing else, the safety guard included, runs meanwhile), at most once per
-#: :data:`SLOW_POLL_QUIET_S` per sampler: a tick's whole budget is shared by everything in it.
+#: Polls longer than this share of the tick period, :data:`SLOW_POLL_STREAK` in a row, are
+#: warned about (the loop cannot keep its rate, and nothing else, the safety guard included,
+#: runs meanwhile), at most once per :data:`SLOW_POLL_QUIET_S` per sampler. In a row: a
+#: single long poll is the machine (a busy CPU, a garbage collection), a slow device is slow
+#: every time.
 SLOW_POLL_SHARE = 0.5
+SLOW_POLL_STREAK = 3
 SLOW_POLL_QUIET_S = 60.0
 
 
@@ -67,6 +70,7 @@ class MeasureContext(Step):
         self.last_poll: tuple[float, float, str] | None = None
         self._taken: list[Sample] = []
         self._slow_said: dict[str, float] = {}  # whose slow poll was warned about, when
+        self._slow_streak = 0  # polls in a row over SLOW_POLL_SHARE of a tick
 
     def on_start(self) -> None:
         s = self.s
@@ -81,20 +85,25 @@ class MeasureContext(Step):
         reports, a sampler taking 0.9 s a poll had the loop run at 1 Hz instead of 10 without
         a word. A poll must return at once; a slow device belongs in the sampler's thread."""
         tick_s = self.s.config.runtime.tick_s
+        if seconds <= SLOW_POLL_SHARE * tick_s:
+            self._slow_streak = 0
+            return
+        self._slow_streak += 1
         said = self._slow_said.get(whose)
-        if seconds <= SLOW_POLL_SHARE * tick_s or (
+        if self._slow_streak < SLOW_POLL_STREAK or (
             said is not None and now - said < SLOW_POLL_QUIET_S
         ):
             return
         self._slow_said[whose] = now
         log.warning(
-            "measure: %s took %.2f s in one poll, %.0f%% of the %.2f s tick: the loop cannot "
-            "keep its rate, and nothing else runs meanwhile (a poll must return at once; "
-            "read a slow device in a thread)",
+            "measure: %s took %.2f s in one poll, %.0f%% of the %.2f s tick, %d polls in a row "
+            "over half a tick: the loop cannot keep its rate, and nothing else runs meanwhile "
+            "(a poll must return at once; read a slow device in a thread)",
             whose,
             seconds,
             100 * seconds / tick_s,
             tick_s,
+            self._slow_streak,
         )
 
     def on_tick(self) -> Status:
@@ -110,6 +119,8 @@ class MeasureContext(Step):
             if ended - began > SLOW_POLL_S:  # (only a slow one is ever asked about)
                 self.last_poll = (ended, ended - began, self._whose() or "a sampler")
                 self._warn_if_slow(ended, ended - began, self.last_poll[2])
+            else:
+                self._slow_streak = 0
         if sample is None:
             return Status.RUNNING
         if sample.faults:

@@ -517,6 +517,36 @@ def test_a_poll_that_takes_much_of_a_tick_is_warned_about_once_naming_the_plugin
     assert not [r for r in caplog.records if "one tick took" in r.getMessage()]
 
 
+def test_a_long_poll_now_and_then_is_the_machine_and_not_warned_about(
+    tmp_path, monkeypatch, caplog
+):
+    """A busy CPU or a garbage collection makes one poll long now and then (the 100-seed
+    repeat on two busy cores warned of time_of_drive): only a streak is a slow sampler."""
+    from app import runtime
+    from app.config import load_config
+    from app.sim.world import SimWorld
+
+    slow = STUCK_PLUGIN.replace(
+        "    def poll(self):\n        time.sleep(3600)"
+        "  # a blocking call: never returns within a tick",
+        "    def start(self, robot, clock):\n        self.polls = 0\n\n"
+        "    def poll(self):\n        self.polls += 1\n"
+        "        time.sleep(0.25 if self.polls % 2 else 0.0)\n"
+        "        return 0.5 if self.polls >= 6 else None",
+    )
+    assert "time.sleep(0.25 if" in slow
+    config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
+    rt = runtime.Runtime.open(
+        quick_config_over(config), "explore", state_dir=tmp_path / "state", world=SimWorld("2x3")
+    )
+    try:
+        with caplog.at_level("WARNING"):
+            rt.run(until=lambda r: r.counts.measurements >= 2, seconds=600, handle_signals=False)
+    finally:
+        rt.close()
+    assert not [r for r in caplog.records if "in one poll" in r.getMessage()]
+
+
 def quick_config_over(config):
     """``config`` with the simulated devices and the quick rounds of the tree-test kit."""
     import dataclasses
