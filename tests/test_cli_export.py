@@ -450,14 +450,20 @@ def test_bad_arguments_are_usage_errors(argv, capsys):
 
 
 def test_export_loads_none_of_the_heavy_modules(simulated, tmp_path):
-    """(The behaviour names come from the table, not from the report's module, which
-    imports matplotlib: an export on a Raspberry Pi is not a figure.)"""
+    """(The behaviour names come from the runs' records or the config's table, not from the
+    report's module, which imports matplotlib: an export on a Raspberry Pi is not a figure.)"""
     heavy = ("py_trees", "pluggy", "cv2", "matplotlib", "serial", "app.runtime", "trees.factory")
-    argv = ["export", "--state", str(simulated), "--out", str(tmp_path / "x.csv")]
+    (tmp_path / "older").mkdir()
+    older = make_real_store(tmp_path / "older" / "affecta.db").parent  # (runs without a table)
+    exports = [
+        ["export", "--state", str(state), "--out", str(tmp_path / f"{n}.csv"), "--what", what]
+        for n, state in enumerate((simulated, older))
+        for what in ("interactions", "measurements")
+    ]
     code = (
         "import sys, json\n"
         "from app.cli import main\n"
-        f"assert main({argv!r}) == 0\n"
+        f"assert all(main(argv) == 0 for argv in {exports!r})\n"
         f"print(json.dumps([m for m in {list(heavy)!r} if m in sys.modules]))\n"
     )
     done = subprocess.run(
@@ -470,4 +476,4 @@ def test_export_loads_none_of_the_heavy_modules(simulated, tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.strip().splitlines()[-1]) == []
-    assert (tmp_path / "x.csv").stat().st_size > 0
+    assert (tmp_path / "0.csv").stat().st_size > 0 and (tmp_path / "1.csv").stat().st_size > 0
