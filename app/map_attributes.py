@@ -468,7 +468,7 @@ def extend_store(
             f"{target_dir}: cannot make the new state directory ({exc.strerror or exc})"
         ) from None
     with Store.open(dst) as out:
-        out.start_run(
+        run = out.start_run(
             mode="extend",
             config={
                 "extended_from": os.fspath(Path(source_dir).resolve()),
@@ -485,6 +485,7 @@ def extend_store(
             },
         )
         out.add_snapshot(extended)
+        out.end_run(run, "extended")
     log.info("extended the map of %s with %s into %s", source_dir, ", ".join(names), target_dir)
     return extended
 

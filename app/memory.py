@@ -280,6 +280,12 @@ class Memory:
             self._store.add_snapshot(self._cm, wall=self._wall())
             self._since_snapshot = 0
 
+    def end_run(self, reason: str) -> None:
+        """Record that this memory's run ended cleanly, and why (a killed one records no end)."""
+        with self._lock:
+            self._check_open()
+            self._store.end_run(self._run_id, reason, wall=self._wall())
+
     def close(self) -> None:
         """Write a final snapshot (if anything changed since the last one) and close the store."""
         with self._lock:

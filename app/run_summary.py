@@ -99,8 +99,10 @@ def _summarise(store: Store, run_id: int | None) -> dict[str, Any]:
     )
     by_run = store.missing_by_run()
     last = max(by_run, default=None)
+    runs = store.runs()
     return {
         "extended_from": extended_from,
+        "unended_runs": [r.id for r in runs if r.unended and r.id != run_id],
         "missing": missing_in_store(by_run),
         "last_measuring_run": None
         if last is None
@@ -163,6 +165,13 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
     )
     if data.get("interrupted"):
         lines.append(_interrupted_line(data["interrupted"], data["interactions"], "store: "))
+    unended = data.get("unended_runs") or []
+    if unended:
+        which = ", ".join(str(r) for r in unended[:10]) + (" ..." if len(unended) > 10 else "")
+        lines.append(
+            f"store: {len(unended)} run(s) did not end cleanly (killed, crashed, or still "
+            f"running): run {which}; what they recorded is kept"
+        )
     last = data.get("last_measuring_run") or {}
     for dim, count in (data.get("missing") or {}).items():
         in_last = last.get("missing", {}).get(dim, 0)

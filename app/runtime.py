@@ -409,6 +409,9 @@ class Runtime:
         self.tick_s = config.runtime.tick_s
         self.stats = TickStats()
         self.ticks = 0
+        #: Why the last :meth:`run` ended ("time", "until", "ticks", "stopped", "error"), as
+        #: the store records the run's end; None before any run.
+        self.stop_reason: str | None = None
         self._resumed = resumed if resumed is not None else Counts()
         self._stop = threading.Event()
         # Ctrl-Z (SIGTSTP) during run(): stop the robot, then suspend (see _suspend)
@@ -570,7 +573,12 @@ class Runtime:
                 store,
                 new_map_factory=factory,
                 # (recorded once the stored map is accepted: a refused store stays as it was)
-                run_id=lambda: store.start_run(mode=mode, config=record),
+                run_id=lambda: store.start_run(
+                    mode=mode,
+                    config=record,
+                    participant=participant,
+                    room=room if room is not None else getattr(world, "room_label", None),
+                ),
                 clock=clock,
                 snapshot_every=config.store.snapshot_every,
             )
@@ -829,13 +837,16 @@ class Runtime:
                     progress(self)
             if self._suspend_asked:  # (it came in the last tick: the loop ended before it)
                 self._suspend()
-        except BaseException:
+        except BaseException as exc:
             with contextlib.suppress(Exception):
                 self.robot.base.stop()
+            # (how the store's run ends: a stop breaking out of a tick, or the loop failing)
+            self.stop_reason = "stopped" if isinstance(exc, KeyboardInterrupt) else "error"
             raise
         finally:
             if restore is not None:
                 restore()
+        self.stop_reason = reason
         return reason
 
     def stop(self) -> None:
@@ -920,6 +931,7 @@ class Runtime:
             ("sources", self._close_sources),
             ("face", self._face_unsubscribe or _nothing),
             ("robot", self.robot.close),
+            ("run end", lambda: self.memory.end_run(self.stop_reason or "closed")),
             ("memory", self.memory.close),
             ("transition log", self._recorder.close),
         ]

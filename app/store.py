@@ -54,7 +54,7 @@ from app.wal import check_wal
 log = logging.getLogger(__name__)
 
 #: Version of the schema this code writes; bump it (and add a migration) when tables change.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: ``PRAGMA application_id`` of an affecta store ("AFFC"), so a foreign SQLite file is refused.
 APPLICATION_ID = 0x41464643
 #: Name of the store file inside the state directory.
@@ -74,7 +74,11 @@ CREATE TABLE runs (
     started_wall REAL NOT NULL,
     mode         TEXT NOT NULL,
     app_version  TEXT NOT NULL,
-    config       TEXT NOT NULL            -- JSON
+    config       TEXT NOT NULL,           -- JSON
+    participant  TEXT,                    -- the study's code given for the run, if any
+    room         TEXT,                    -- the room label given or simulated, if any
+    ended_wall   REAL,                    -- NULL: the run never ended cleanly (killed, crashed)
+    stop_reason  TEXT                     -- why it ended: time, stopped, until, ticks, error
 );
 CREATE TABLE map_events (
     seq      INTEGER PRIMARY KEY,         -- the one order in which the map changed
@@ -136,6 +140,10 @@ CREATE INDEX snapshots_seq ON snapshots(event_seq);
 
 _TABLES = ("meta", "runs", "map_events", "measurements", "interactions", "snapshots")
 
+#: ``runs.stop_reason`` of the runs made before runs recorded their end (schema 3): whether
+#: they ended cleanly is not known, which is not the same as a run killed since.
+END_NOT_RECORDED = "not recorded"
+
 #: What brings a store of schema N-1 to N (one transaction with the new ``user_version``).
 #: A store is upgraded when it is opened for writing; read-only, an older one is read as is.
 _UPGRADES = {
@@ -144,6 +152,13 @@ _UPGRADES = {
     # before it had no such count: 0, as nothing recorded it.
     2: "ALTER TABLE interactions ADD COLUMN interrupted INTEGER NOT NULL DEFAULT 0 "
     "CHECK (interrupted >= 0);",
+    # 3: a run as a study's session: who and where it was for, when and why it ended. Runs
+    # from before have NULLs: not known, and no end recorded (a report says so).
+    3: "ALTER TABLE runs ADD COLUMN participant TEXT;\n"
+    "ALTER TABLE runs ADD COLUMN room TEXT;\n"
+    "ALTER TABLE runs ADD COLUMN ended_wall REAL;\n"
+    "ALTER TABLE runs ADD COLUMN stop_reason TEXT;\n"
+    f"UPDATE runs SET stop_reason = '{END_NOT_RECORDED}';",
 }
 
 
@@ -246,6 +261,17 @@ class Run:
     mode: str
     app_version: str
     config: Mapping[str, Any]
+    participant: str | None = None
+    room: str | None = None
+    #: None when the run has not ended cleanly: killed, crashed, or still running (its
+    #: ``stop_reason`` is then None too; :data:`END_NOT_RECORDED` from before ends were kept).
+    ended_wall: float | None = None
+    stop_reason: str | None = None
+
+    @property
+    def unended(self) -> bool:
+        """Whether the run has no clean end on record: killed, crashed or still running."""
+        return self.ended_wall is None and self.stop_reason is None
 
 
 @dataclass(frozen=True)
@@ -699,13 +725,25 @@ class Store:
         config: Mapping[str, Any],
         app_version: str = __version__,
         wall: float | None = None,
+        participant: str | None = None,
+        room: str | None = None,
     ) -> int:
         """Record the start of a run (its own transaction); returns the run id."""
         text = json.dumps(config, sort_keys=True, allow_nan=False)
         with self.transaction():
             return self._insert(
-                "INSERT INTO runs(started_wall, mode, app_version, config) VALUES (?, ?, ?, ?)",
-                (time.time() if wall is None else wall, mode, app_version, text),
+                "INSERT INTO runs(started_wall, mode, app_version, config, participant, room) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (time.time() if wall is None else wall, mode, app_version, text, participant, room),
+            )
+
+    def end_run(self, run_id: int, reason: str, *, wall: float | None = None) -> None:
+        """Record that run ``run_id`` ended cleanly, and why (its own transaction): a run
+        without an end was killed or crashed, which a study must be able to tell."""
+        with self.transaction(), self._errors("cannot write"):
+            self._conn.execute(
+                "UPDATE runs SET ended_wall = ?, stop_reason = ? WHERE id = ?",
+                (time.time() if wall is None else wall, reason, int(run_id)),
             )
 
     def add_update_event(self, x: np.ndarray) -> int:
@@ -978,11 +1016,14 @@ class Store:
     # ---- queries ---------------------------------------------------------------------------
 
     def runs(self) -> list[Run]:
+        """Every run, oldest first (a store of schema 2, read as is, has no session columns:
+        they are None)."""
+        extra = ", participant, room, ended_wall, stop_reason" if self.schema_version >= 3 else ""
         rows = self._query(
-            "SELECT id, started_wall, mode, app_version, config FROM runs ORDER BY id"
+            f"SELECT id, started_wall, mode, app_version, config{extra} FROM runs ORDER BY id"
         )
         with self._decoding("a run"):
-            return [Run(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows]
+            return [Run(r[0], r[1], r[2], r[3], json.loads(r[4]), *r[5:]) for r in rows]
 
     def run_count(self) -> int:
         return int(self._query("SELECT COUNT(*) FROM runs")[0][0])

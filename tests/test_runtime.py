@@ -785,3 +785,77 @@ def test_the_last_transitions_are_read_from_the_end_as_the_whole_log_reads_them(
     lineno = bad.splitlines().index("[1, 2]") + 1
     with pytest.raises(ValueError, match=rf"line {lineno} is not a transition"):
         list(read_transitions(log_file, last=8))
+
+
+def test_a_run_records_who_where_when_and_why_it_ended_and_a_killed_one_says_it_did_not(
+    tmp_path, capsys
+):
+    """A study's sessions: the participant and room a run was given, its end and why; a
+    session killed midway looked like a finished one in the store, status and report."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from app.cli import main
+    from app.runtime import Runtime
+    from app.sim.world import SimWorld
+
+    rt = Runtime.open(quick_config(4), "train", state_dir=tmp_path, world=SimWorld("2x3", seed=4),
+                      participant="P07", room="Lab A")  # fmt: skip
+    try:
+        rt.run(seconds=30, handle_signals=False)
+    finally:
+        rt.close()
+    same = tmp_path / "same.toml"  # (the attributes the first run's map was made of)
+    same.write_text(
+        "[attributes.audio_level]\nenabled = false\n[attributes.room_colour]\nenabled = false\n"
+    )
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "app",
+            "simulate",
+            "--config",
+            str(same),
+            "--state",
+            str(tmp_path),
+            "--pace",
+            "20",
+            "--minutes",
+            "30",
+            "--no-web",
+            "--quiet",
+            "--seed",
+            "5",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        for _ in range(300):  # (until its run is recorded)
+            with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
+                if len(store.runs()) == 2:
+                    break
+            time.sleep(0.1)
+        else:
+            pytest.fail("the second run never started")
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    with Store.open(store_path(tmp_path), create=False, readonly=True) as store:
+        first, killed = store.runs()
+    assert (first.participant, first.room, first.stop_reason) == ("P07", "Lab A", "time")
+    assert first.ended_wall is not None and not first.unended
+    assert killed.unended and killed.ended_wall is None
+    assert main(["status", "--state", str(tmp_path)]) == 0
+    assert "1 run(s) did not end cleanly (killed, crashed, or still running): run 2" in (
+        capsys.readouterr().out
+    )
+    assert main(["report", "--state", str(tmp_path), "--out", str(tmp_path / "report")]) == 0
+    text = (tmp_path / "report" / "report.md").read_text()
+    (row1,) = [r for r in text.splitlines() if r.startswith("| 1 | train |")]
+    assert "(time)" in row1 and "| P07 | Lab A |" in row1
+    (row2,) = [r for r in text.splitlines() if r.startswith("| 2 | train |")]
+    assert "**no clean end**" in row2

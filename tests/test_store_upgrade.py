@@ -105,3 +105,23 @@ def test_an_upgrade_that_fails_half_way_leaves_the_older_store_whole(tmp_path, m
     with Store.open(path, create=False) as store:  # and the real upgrade still goes through
         assert store.schema_version == SCHEMA_VERSION
         assert len(store.interactions()) == 4
+
+
+def test_an_upgraded_stores_old_runs_say_their_end_was_not_recorded_not_that_they_died(
+    tmp_path, capsys
+):
+    """Schema 3 records each run's end; the runs from before have none, which must not read
+    as killed. The run that upgraded it records its own end."""
+    state = _state_with_schema1_store(tmp_path)
+    assert main(
+        ["simulate", "--state", str(state), "--room", "2x3", "--minutes", "1", "--people", "0",
+         "--no-web", "--quiet", "--seed", "3"]
+    ) == 0  # fmt: skip
+    capsys.readouterr()
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        old, new = store.runs()
+    assert (old.ended_wall, old.stop_reason, old.unended) == (None, "not recorded", False)
+    assert new.stop_reason == "time" and new.ended_wall >= new.started_wall
+    assert new.room == "2x3" and not new.unended
+    assert main(["status", "--state", str(state)]) == 0
+    assert "did not end cleanly" not in capsys.readouterr().out

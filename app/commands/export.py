@@ -76,7 +76,18 @@ MEASUREMENT_COLUMNS = (
     "node_col",
     "learned",
 )
-RUN_COLUMNS = ("run_id", "started_utc", "started_epoch", "mode", "app_version")
+RUN_COLUMNS = (
+    "run_id",
+    "started_utc",
+    "started_epoch",
+    "mode",
+    "participant",
+    "room",
+    "ended_utc",
+    "ended_epoch",
+    "stop_reason",
+    "app_version",
+)
 #: Columns that hold text a person or a config chose (the formula guard's business in CSV);
 #: every other column is a number, a time the export writes, or empty.
 TEXT_COLUMNS = frozenset(
@@ -89,6 +100,7 @@ TEXT_COLUMNS = frozenset(
         "winner_name",
         "source",
         "strategy",
+        "stop_reason",
         "app_version",
     }
 )
@@ -319,10 +331,19 @@ def _times(prefix: str, wall: Any, what: str) -> Row:
 
 
 def _run_row(run: Run) -> Row:
+    ended = (
+        {"ended_utc": None, "ended_epoch": None}
+        if run.ended_wall is None
+        else _times("ended", run.ended_wall, f"run {run.id}")
+    )
     return {
         "run_id": run.id,
         **_times("started", run.started_wall, f"run {run.id}"),
         "mode": run.mode,
+        "participant": run.participant,
+        "room": run.room,
+        **ended,
+        "stop_reason": run.stop_reason,
         "app_version": run.app_version,
     }
 

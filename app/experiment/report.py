@@ -16,6 +16,7 @@ from the same dictionaries that go to ``summary.json``, so the two never disagre
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import itertools
 import json
 import logging
@@ -611,6 +612,7 @@ def write_store_report(
             totals = store.totals()
             missing = missing_in_store(store.missing_by_run())
             tables = store.behavior_tables()
+            sessions = _sessions(store)
         summary: dict[str, Any] = {
             "state_dir": str(state_dir),
             "rooms": {
@@ -630,6 +632,7 @@ def write_store_report(
             "votes": totals.votes,
             "interrupted": totals.interrupted,
             "missing": missing,
+            "sessions": sessions,
             "behavior_tables": [
                 {"from_run": run, "source": t.get("source"), "behaviors": t["behaviors"]}
                 for run, t in tables
@@ -650,6 +653,58 @@ def write_store_report(
             encoding="utf-8",
         )
     return summary
+
+
+def _sessions(store: Store) -> list[dict[str, Any]]:
+    """Each run as a study's session: phase, times, participant, room, its interactions and
+    votes, and whether it ended cleanly (a killed one's rows are kept, and counted above)."""
+    counts: dict[int, list[int]] = {}
+    for i in store.interactions():
+        c = counts.setdefault(i.run_id, [0, 0])
+        c[0] += 1
+        c[1] += i.winner is not None
+    return [
+        {
+            "run": r.id,
+            "mode": r.mode,
+            "started": _utc(r.started_wall),
+            "ended": None if r.ended_wall is None else _utc(r.ended_wall),
+            "stop_reason": r.stop_reason,
+            "participant": r.participant,
+            "room": r.room,
+            "interactions": counts.get(r.id, [0, 0])[0],
+            "votes": counts.get(r.id, [0, 0])[1],
+        }
+        for r in store.runs()
+    ]
+
+
+def _utc(wall: float) -> str:
+    return datetime.datetime.fromtimestamp(wall, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S")
+
+
+def _sessions_section(sessions: Sequence[Mapping[str, Any]]) -> list[str]:
+    if not sessions:
+        return []
+    lines = [
+        "## Sessions",
+        "",
+        "| run | phase | started (UTC) | ended | participant | room | interactions | votes |",
+        "|---:|---|---|---|---|---|---:|---:|",
+    ]
+    for r in sessions:
+        if r["ended"] is not None:
+            ended = f"{r['ended'][11:]} ({r['stop_reason']})"
+        elif r["stop_reason"] is not None:
+            ended = str(r["stop_reason"])  # (before runs recorded their end)
+        else:
+            ended = "**no clean end** (killed, crashed, or still running)"
+        lines.append(
+            f"| {r['run']} | {r['mode']} | {r['started']} | {ended} | "
+            f"{_cell(r['participant'] or '—')} | {_cell(r['room'] or '—')} | "
+            f"{r['interactions']} | {r['votes']} |"
+        )
+    return [*lines, ""]
 
 
 def _tables_changed(tables: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -746,6 +801,7 @@ def store_markdown(
         "",
         *_room_table(stats, labels),
         "",
+        *_sessions_section(summary.get("sessions") or []),
         *_figure_section(written, grid=grid, paper=False, best_by=summary["picks_by"]),
     ]
     return "\n".join(lines) + "\n"
