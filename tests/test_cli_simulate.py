@@ -139,3 +139,17 @@ def test_a_vote_taken_just_before_a_stop_is_in_the_printed_summary(tmp_path, cap
     (this_run,) = re.findall(r"this run: .*?(\d+) votes", out)
     (stored,) = re.findall(r"store: .*?(\d+) votes", out)
     assert int(this_run) == int(stored) == votes
+
+
+def test_simulate_takes_a_participant_code_as_run_does(tmp_path, capsys):
+    """A dry run of a study's participant handling needs its real codes, not sim-person-1."""
+    from app.store import Store, store_path
+
+    state = tmp_path / "state"
+    assert main(["simulate", "--state", str(state), "--minutes", "4", "--seed", "2",
+                 "--people", "1", "--room", "2x3", "--no-web", "--quiet",
+                 "--participant", " P01 "]) == 0  # fmt: skip
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        people = {i.person for i in store.interactions()}
+        (run,) = store.runs()
+    assert people == {"P01"} and run.participant == "P01"

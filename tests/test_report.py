@@ -510,3 +510,22 @@ def test_a_stored_room_label_with_a_bar_does_not_split_the_reports_tables(state,
     lines = (out / "report.md").read_text().splitlines()
     rows = [r for r in lines if r.startswith("|") and "Room" in r]
     assert rows and all(r.startswith("| Room \\| B |") for r in rows)
+
+
+def test_a_report_of_votes_under_two_strategies_says_whose_rule_the_picks_follow(tmp_path, capsys):
+    """A pilot under one strategy, the study under another: the picks follow the latest
+    interaction's strategy, and the report never said the store mixed them."""
+    state = tmp_path / "state"
+    for strategy in ("paper", "thompson"):
+        assert main(["simulate", "--state", str(state), "--minutes", "4", "--seed", "2",
+                     "--people", "1", "--room", "2x3", "--no-web", "--quiet",
+                     "--strategy", strategy]) == 0  # fmt: skip
+    capsys.readouterr()
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        voted = [i.strategy for i in store.interactions() if i.winner is not None]
+    assert main(["report", "--state", str(state), "--out", str(tmp_path / "out")]) == 0
+    text = (tmp_path / "out" / "report.md").read_text()
+    counts = f"`paper` {voted.count('paper')}, `thompson` {voted.count('thompson')}"
+    assert voted.count("paper") and voted.count("thompson")
+    assert f"under more than one learning strategy ({counts}); the picks below" in text
+    assert "follow `thompson`" in text

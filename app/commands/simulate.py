@@ -16,7 +16,14 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.cli import UserError, add_config_option, add_state_option, positive_number, seed_value
+from app.cli import (
+    UserError,
+    add_config_option,
+    add_state_option,
+    participant_label,
+    positive_number,
+    seed_value,
+)
 from app.commands._common import (
     StartupSignals,
     add_accept_changed_behaviors_option,
@@ -47,6 +54,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--strategy",
         choices=sorted(STRATEGY_NAMES),
         help="learning strategy (default: the config's [learning] strategy, thompson unless set)",
+    )
+    p.add_argument(
+        "--participant",
+        type=participant_label,
+        metavar="LABEL",
+        help="a study's code for whoever the robot meets in this run, as `affecta run` takes "
+        "it (default: each simulated person's own label)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     p.add_argument(
@@ -130,6 +144,7 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
             args.mode,
             state_dir=state,
             world=world,
+            participant=args.participant,
             accept_changed_behaviors=args.accept_changed_behaviors,
         )
     except (StoreError, MapMismatchError, BehaviorTableError, HardwareError, TreeError) as exc:

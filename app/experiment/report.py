@@ -613,6 +613,7 @@ def write_store_report(
             missing = missing_in_store(store.missing_by_run())
             tables = store.behavior_tables()
             sessions = _sessions(store)
+            by_strategy = Counter(i.strategy for i in store.interactions() if i.winner is not None)
         summary: dict[str, Any] = {
             "state_dir": str(state_dir),
             "rooms": {
@@ -633,6 +634,7 @@ def write_store_report(
             "interrupted": totals.interrupted,
             "missing": missing,
             "sessions": sessions,
+            "votes_by_strategy": dict(sorted(by_strategy.items())),
             "behavior_tables": [
                 {"from_run": run, "source": t.get("source"), "behaviors": t["behaviors"]}
                 for run, t in tables
@@ -707,6 +709,19 @@ def _sessions_section(sessions: Sequence[Mapping[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
+def _strategies_mixed(votes: Mapping[str, int], picks_by: str) -> list[str]:
+    """A sentence when the votes came under more than one learning strategy (a pilot, an
+    aborted session): the picks follow one rule, which the reader must know."""
+    if len(votes) < 2:
+        return []
+    shown = ", ".join(f"`{name}` {n}" for name, n in votes.items())
+    return [
+        f"\nThe votes were collected under more than one learning strategy ({shown}); the "
+        f"picks below (the map's pick, Figure 4) follow `{picks_by}`, the strategy of the "
+        "store's latest interaction."
+    ]
+
+
 def _tables_changed(tables: Sequence[Mapping[str, Any]]) -> list[str]:
     """A paragraph when the votes were given under more than one behaviour table (runs
     started with ``--accept-changed-behaviors``): the counts below pool them."""
@@ -755,6 +770,7 @@ def store_markdown(
             for dim, n in (summary.get("missing") or {}).items()
         ),
         *_tables_changed(summary.get("behavior_tables") or []),
+        *_strategies_mixed(summary.get("votes_by_strategy") or {}, summary["picks_by"]),
         "",
         "## Best and worst behaviour per room",
         "",
