@@ -1191,8 +1191,9 @@ def apply_event(cm: ContextMap, event: MapEvent) -> None:
     elif event.kind == "vote":
         assert event.node is not None and event.winner is not None and event.loser is not None
         cm.record_vote(event.node, event.winner, event.loser)
-    else:  # the schema's CHECK makes this unreachable for a sound file
-        raise StoreError(f"unknown map event kind {event.kind!r} at seq {event.seq}")
+    else:  # the schema's CHECK makes this unreachable for a sound file: a flipped bit
+        # (ValueError: the replay's _decoding names the store file and calls it damaged)
+        raise ValueError(f"unknown map event kind {event.kind!r} at seq {event.seq}")
 
 
 # --------------------------------------------------------------------------------------------

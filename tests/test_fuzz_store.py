@@ -190,3 +190,17 @@ def test_values_the_integrity_check_misses_are_store_errors(tmp_path, real_store
     conn.close()
     with Store.open(path, readonly=True) as store, pytest.raises(StoreError, match=str(path)):
         read(store)
+
+
+def test_a_map_event_whose_kind_a_flipped_bit_changed_names_the_damaged_file(folder, real_store):
+    """The fuzzer found it: 'update' with one bit flipped ('tpdate') got past SQLite's CHECK
+    (checked on write, not on read) and the replay's error did not name the file."""
+    at = real_store.find(b"update")
+    assert at > 0
+    data = bytearray(real_store)
+    data[at] ^= 0x01  # (u -> t)
+    path = fresh(folder, bytes(data))
+    with Store.open(path, readonly=True) as store, pytest.raises(StoreError) as damaged:
+        store.rebuild_map()
+    assert str(path) in str(damaged.value) and "damaged" in str(damaged.value)
+    assert "'tpdate'" in str(damaged.value)
