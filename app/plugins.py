@@ -391,7 +391,11 @@ def load_plugins(
         # (each import names itself if interrupted)
         candidates += _entry_point_candidates(disabled)
     candidates += _code_candidates(extra)
-    unknown = disabled - {_plain(n) for c in candidates for n in (c.name, c.source)}
+    unknown = disabled - {  # (what _is_disabled matches: the name, or an installed one's
+        _plain(n)  # distribution; not "built-in")
+        for c in candidates
+        for n in ((c.name,) if c.source in (BUILTIN_SOURCE, CODE_SOURCE) else (c.name, c.source))
+    }
     if unknown:  # (a typo would set nothing aside, and the hang it was for come back)
         log.warning(
             "$%s names %s, which no plugin or distribution is called; the plugins are: %s",

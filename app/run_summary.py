@@ -169,8 +169,8 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
     if unended:
         which = ", ".join(str(r) for r in unended[:10]) + (" ..." if len(unended) > 10 else "")
         lines.append(
-            f"store: {len(unended)} run(s) did not end cleanly (killed, crashed, or still "
-            f"running): run {which}; what they recorded is kept"
+            f"store: {len(unended)} run(s) have no end recorded (killed, or still running): "
+            f"run {which}; what they recorded is kept"
         )
     last = data.get("last_measuring_run") or {}
     for dim, count in (data.get("missing") or {}).items():

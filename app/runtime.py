@@ -410,7 +410,8 @@ class Runtime:
         self.stats = TickStats()
         self.ticks = 0
         #: Why the last :meth:`run` ended ("time", "until", "ticks", "stopped", "error"), as
-        #: the store records the run's end; None before any run.
+        #: the store records the run's end ("closed" if none ran); a command that fails
+        #: between open and run sets it ("error", "stopped").
         self.stop_reason: str | None = None
         self._resumed = resumed if resumed is not None else Counts()
         self._stop = threading.Event()

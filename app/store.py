@@ -77,8 +77,8 @@ CREATE TABLE runs (
     config       TEXT NOT NULL,           -- JSON
     participant  TEXT,                    -- the study's code given for the run, if any
     room         TEXT,                    -- the room label given or simulated, if any
-    ended_wall   REAL,                    -- NULL: the run never ended cleanly (killed, crashed)
-    stop_reason  TEXT                     -- why it ended: time, stopped, until, ticks, error
+    ended_wall   REAL,                    -- NULL: no end recorded (killed, or still running)
+    stop_reason  TEXT                     -- time, stopped, until, ticks, error, closed, extended
 );
 CREATE TABLE map_events (
     seq      INTEGER PRIMARY KEY,         -- the one order in which the map changed
@@ -1016,9 +1016,12 @@ class Store:
     # ---- queries ---------------------------------------------------------------------------
 
     def runs(self) -> list[Run]:
-        """Every run, oldest first (a store of schema 2, read as is, has no session columns:
-        they are None)."""
-        extra = ", participant, room, ended_wall, stop_reason" if self.schema_version >= 3 else ""
+        """Every run, oldest first (a store older than schema 3, read as is, has no session
+        columns: its runs are what the upgrade makes them, :data:`END_NOT_RECORDED`)."""
+        if self.schema_version >= 3:
+            extra = ", participant, room, ended_wall, stop_reason"
+        else:  # (not "no end recorded": that would say every run of an older store was killed)
+            extra = f", NULL, NULL, NULL, '{END_NOT_RECORDED}'"
         rows = self._query(
             f"SELECT id, started_wall, mode, app_version, config{extra} FROM runs ORDER BY id"
         )

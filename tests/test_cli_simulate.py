@@ -153,3 +153,17 @@ def test_simulate_takes_a_participant_code_as_run_does(tmp_path, capsys):
         people = {i.person for i in store.interactions()}
         (run,) = store.runs()
     assert people == {"P01"} and run.participant == "P01"
+
+
+def test_a_run_that_fails_before_its_loop_is_recorded_as_ended_by_an_error(tmp_path, capsys):
+    """Between opening the robot and its loop (the web page, --pace, a SIGTERM) a failure
+    was recorded as a clean end, 'closed', as if the run had done its work."""
+    from app.store import Store, store_path
+
+    state = tmp_path / "state"
+    assert main(["simulate", "--state", str(state), "--minutes", "1", "--no-web", "--quiet",
+                 "--pace", "0"]) == 2  # fmt: skip
+    assert "--pace must be > 0" in capsys.readouterr().err
+    with Store.open(store_path(state), create=False, readonly=True) as store:
+        (run,) = store.runs()
+    assert run.stop_reason == "error" and run.ended_wall is not None

@@ -850,7 +850,7 @@ def test_a_run_records_who_where_when_and_why_it_ended_and_a_killed_one_says_it_
     assert first.ended_wall is not None and not first.unended
     assert killed.unended and killed.ended_wall is None
     assert main(["status", "--state", str(tmp_path)]) == 0
-    assert "1 run(s) did not end cleanly (killed, crashed, or still running): run 2" in (
+    assert "1 run(s) have no end recorded (killed, or still running): run 2" in (
         capsys.readouterr().out
     )
     assert main(["report", "--state", str(tmp_path), "--out", str(tmp_path / "report")]) == 0
@@ -858,4 +858,4 @@ def test_a_run_records_who_where_when_and_why_it_ended_and_a_killed_one_says_it_
     (row1,) = [r for r in text.splitlines() if r.startswith("| 1 | train |")]
     assert "(time)" in row1 and "| P07 | Lab A |" in row1
     (row2,) = [r for r in text.splitlines() if r.startswith("| 2 | train |")]
-    assert "**no clean end**" in row2
+    assert "no end recorded (killed, or still running)" in row2

@@ -124,4 +124,19 @@ def test_an_upgraded_stores_old_runs_say_their_end_was_not_recorded_not_that_the
     assert new.stop_reason == "time" and new.ended_wall >= new.started_wall
     assert new.room == "2x3" and not new.unended
     assert main(["status", "--state", str(state)]) == 0
-    assert "did not end cleanly" not in capsys.readouterr().out
+    assert "no end recorded" not in capsys.readouterr().out
+
+
+def test_an_older_store_read_as_is_does_not_say_its_runs_were_killed(tmp_path, capsys):
+    """Read-only, an older store is not upgraded: its runs have no end columns, which read
+    as "no end recorded" (killed) in status, the report and the export."""
+    state = _state_with_schema1_store(tmp_path)
+    before = _digest(store_path(state))
+    assert main(["status", "--state", str(state)]) == 0
+    assert "no end recorded" not in capsys.readouterr().out
+    assert main(["export", "--state", str(state), "--what", "runs"]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert len(rows) == 2 and rows[1].split(",")[-2] == "not recorded"
+    assert main(["report", "--state", str(state), "--out", str(tmp_path / "out")]) == 0
+    assert "no end recorded" not in (tmp_path / "out" / "report.md").read_text()
+    assert _digest(store_path(state)) == before  # (and nothing was written to it)

@@ -25,6 +25,7 @@ from app.commands._common import (
     store_failures_said,
 )
 from app.modes import MODES
+from app.stopping import is_interrupt
 from app.store import StoreError, resolve_state_dir
 
 
@@ -116,6 +117,9 @@ def _run_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
         seconds = None if args.minutes is None else args.minutes * 60
         with store_failures_said(state):
             reason = rt.run(seconds=seconds)
+    except BaseException as exc:  # (before the loop ran: the web page, a SIGTERM)
+        rt.stop_reason = rt.stop_reason or ("stopped" if is_interrupt(exc) else "error")
+        raise
     finally:
         signals.stopping()
         if web is not None:

@@ -32,6 +32,7 @@ from app.commands._common import (
 )
 from app.config import STRATEGY_NAMES, Config, SimConfig, parse_room, setting_problem
 from app.modes import MODES
+from app.stopping import is_interrupt
 from app.store import StoreError, resolve_state_dir
 
 if TYPE_CHECKING:  # (imported when a simulation runs: the commands load fast)
@@ -157,6 +158,9 @@ def _simulate_guarded(args: argparse.Namespace, signals: StartupSignals) -> int:
 
             web = start_web(config, rt, state, fallback_port=True)
         reason, ran = _simulate_loop(args, config, rt, world, state)
+    except BaseException as exc:  # (before the loop ran: --pace, the web page, a SIGTERM)
+        rt.stop_reason = rt.stop_reason or ("stopped" if is_interrupt(exc) else "error")
+        raise
     finally:
         signals.stopping()
         if web is not None:

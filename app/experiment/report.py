@@ -696,11 +696,11 @@ def _sessions_section(sessions: Sequence[Mapping[str, Any]]) -> list[str]:
     ]
     for r in sessions:
         if r["ended"] is not None:
-            ended = f"{r['ended'][11:]} ({r['stop_reason']})"
+            ended = f"{r['ended']} ({r['stop_reason']})"
         elif r["stop_reason"] is not None:
             ended = str(r["stop_reason"])  # (before runs recorded their end)
         else:
-            ended = "**no clean end** (killed, crashed, or still running)"
+            ended = "no end recorded (killed, or still running)"
         lines.append(
             f"| {r['run']} | {r['mode']} | {r['started']} | {ended} | "
             f"{_cell(r['participant'] or '—')} | {_cell(r['room'] or '—')} | "
