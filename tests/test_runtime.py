@@ -484,11 +484,9 @@ def test_a_slow_tick_is_logged_naming_the_plugin_whose_poll_took_the_time(
     assert poll >= 0.5
 
 
-def test_a_poll_that_takes_much_of_a_tick_is_warned_about_once_naming_the_plugin(
-    tmp_path, monkeypatch, caplog
-):
-    """A sampler taking 0.25 s a poll (5 polls a sample, under the runtime's one-second slow
-    tick) had the loop run at a quarter of its rate without a word."""
+def _poll_warnings(tmp_path, monkeypatch, caplog, sleep_s: str, polls: int):
+    """Two samples of a plugin whose poll ``n`` sleeps ``sleep_s`` (an expression in ``n``)
+    and answers at its ``polls``-th poll; the warnings of slow polls and of slow ticks."""
     from app import runtime
     from app.config import load_config
     from app.sim.world import SimWorld
@@ -497,10 +495,11 @@ def test_a_poll_that_takes_much_of_a_tick_is_warned_about_once_naming_the_plugin
         "    def poll(self):\n        time.sleep(3600)"
         "  # a blocking call: never returns within a tick",
         "    def start(self, robot, clock):\n        self.polls = 0\n\n"
-        "    def poll(self):\n        self.polls += 1\n        time.sleep(0.25)\n"
-        "        return 0.5 if self.polls >= 5 else None",
+        "    def poll(self):\n        self.polls += 1\n        n = self.polls\n"
+        f"        time.sleep({sleep_s})\n"
+        f"        return 0.5 if n >= {polls} else None",
     )
-    assert "time.sleep(0.25)" in slow
+    assert f"time.sleep({sleep_s})" in slow
     config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
     rt = runtime.Runtime.open(
         quick_config_over(config), "explore", state_dir=tmp_path / "state", world=SimWorld("2x3")
@@ -510,11 +509,22 @@ def test_a_poll_that_takes_much_of_a_tick_is_warned_about_once_naming_the_plugin
             rt.run(until=lambda r: r.counts.measurements >= 2, seconds=600, handle_signals=False)
     finally:
         rt.close()
-    said = [r.getMessage() for r in caplog.records if "in one poll" in r.getMessage()]
+    messages = [r.getMessage() for r in caplog.records]
+    return [m for m in messages if "in one poll" in m], [
+        m for m in messages if "one tick took" in m
+    ]
+
+
+def test_a_poll_that_takes_much_of_a_tick_is_warned_about_once_naming_the_plugin(
+    tmp_path, monkeypatch, caplog
+):
+    """A sampler taking 0.25 s a poll (5 polls a sample, under the runtime's one-second slow
+    tick) had the loop run at a quarter of its rate without a word."""
+    said, slow_ticks = _poll_warnings(tmp_path, monkeypatch, caplog, "0.25", polls=5)
     assert len(said) == 1, said  # (ten slow polls, one warning a minute)
     assert said[0].startswith("measure: plugin stuck's attribute stuck took 0.2")
-    assert f"of the {rt.tick_s:.2f} s tick" in said[0]
-    assert not [r for r in caplog.records if "one tick took" in r.getMessage()]
+    assert "of the 0.10 s tick" in said[0]
+    assert not slow_ticks
 
 
 def test_a_long_poll_now_and_then_is_the_machine_and_not_warned_about(
@@ -522,29 +532,8 @@ def test_a_long_poll_now_and_then_is_the_machine_and_not_warned_about(
 ):
     """A busy CPU or a garbage collection makes one poll long now and then (the 100-seed
     repeat on two busy cores warned of time_of_drive): only a streak is a slow sampler."""
-    from app import runtime
-    from app.config import load_config
-    from app.sim.world import SimWorld
-
-    slow = STUCK_PLUGIN.replace(
-        "    def poll(self):\n        time.sleep(3600)"
-        "  # a blocking call: never returns within a tick",
-        "    def start(self, robot, clock):\n        self.polls = 0\n\n"
-        "    def poll(self):\n        self.polls += 1\n"
-        "        time.sleep(0.25 if self.polls % 2 else 0.0)\n"
-        "        return 0.5 if self.polls >= 6 else None",
-    )
-    assert "time.sleep(0.25 if" in slow
-    config = load_config(_install_stuck_plugin(tmp_path, monkeypatch, slow))
-    rt = runtime.Runtime.open(
-        quick_config_over(config), "explore", state_dir=tmp_path / "state", world=SimWorld("2x3")
-    )
-    try:
-        with caplog.at_level("WARNING"):
-            rt.run(until=lambda r: r.counts.measurements >= 2, seconds=600, handle_signals=False)
-    finally:
-        rt.close()
-    assert not [r for r in caplog.records if "in one poll" in r.getMessage()]
+    said, _ = _poll_warnings(tmp_path, monkeypatch, caplog, "0.25 if n % 2 else 0.0", polls=6)
+    assert not said
 
 
 def quick_config_over(config):

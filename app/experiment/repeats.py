@@ -16,6 +16,7 @@ preference rate with 95% Student t intervals.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import json
 import logging
@@ -24,7 +25,7 @@ import multiprocessing
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
@@ -332,22 +333,39 @@ def _run_in_pool(
     batch = workers * JOBS_PER_WORKER
     try:
         for start in range(0, len(todo), batch):
-            part = todo[start : start + batch]
-            _run_in_pool_with(work, part, workers, results, progress, total, out, scratch)
+            pool = _pool_results(work, todo[start : start + batch], workers, scratch)
+            with contextlib.closing(pool):  # (a stop between two results ends the pool now)
+                for summaries in pool:
+                    _collect([summaries], results, progress, total)
+    except _PoolBroke as broke:
+        # (every unfinished job fails at once: which one's worker died is not known, so all
+        # of their seeds are named)
+        seeds = broke.seeds
+        shown = ", ".join(str(seed) for seed in seeds[:5])
+        more = f" and {len(seeds) - 5} more" if len(seeds) > 5 else ""
+        during = f"seed {shown}" if len(seeds) == 1 else f"one of seeds {shown}"
+        raise WorkerDied(
+            f"a worker process died (killed, or out of memory?) during {during}{more}; the "
+            f"{len(results)} finished runs are kept in {out / 'runs'}: run the same command "
+            "again to resume"
+        ) from None
     finally:  # (the workers are gone by now: _stop joined them, or shutdown waited)
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _run_in_pool_with(
-    work: Callable[[Job], list[dict[str, Any]]],
-    todo: list[Job],
-    workers: int,
-    results: dict[tuple[str, int], dict[str, Any]],
-    progress: Callable[[dict[str, Any], int, int], None] | None,
-    total: int,
-    out: Path,
-    scratch: str,
-) -> None:
+class _PoolBroke(Exception):
+    """A worker of the pool died; ``seeds``: those of the jobs it left unfinished."""
+
+    def __init__(self, seeds: list[int]) -> None:
+        super().__init__(seeds)
+        self.seeds = seeds
+
+
+def _pool_results(
+    work: Callable[[Job], list[dict[str, Any]]], todo: list[Job], workers: int, scratch: str
+) -> Generator[list[dict[str, Any]], None, None]:
+    """Each job's summaries from one pool of ``workers`` processes, as they finish; the
+    workers are terminated if the caller stops early (closing this) or anything fails."""
     pool = ProcessPoolExecutor(
         workers,
         mp_context=_worker_context(),
@@ -363,20 +381,10 @@ def _run_in_pool_with(
                 try:
                     summaries = future.result()
                 except BrokenProcessPool:
-                    # (every unfinished job fails at once: which one's worker died is not
-                    # known, so all of their seeds are named)
-                    seeds = sorted({j[1] for j in pending.values()})
-                    shown = ", ".join(str(seed) for seed in seeds[:5])
-                    more = f" and {len(seeds) - 5} more" if len(seeds) > 5 else ""
-                    during = f"seed {shown}" if len(seeds) == 1 else f"one of seeds {shown}"
-                    raise WorkerDied(
-                        f"a worker process died (killed, or out of memory?) during {during}"
-                        f"{more}; the {len(results)} finished runs are kept in "
-                        f"{out / 'runs'}: run the same command again to resume"
-                    ) from None
+                    raise _PoolBroke(sorted({j[1] for j in pending.values()})) from None
                 del pending[future]
-                _collect([summaries], results, progress, total)
-    except BaseException:
+                yield summaries
+    except BaseException:  # (GeneratorExit too: the caller stopped)
         _stop(pool)
         raise
     pool.shutdown(wait=True)
