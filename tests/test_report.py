@@ -273,19 +273,26 @@ def test_a_report_killed_after_its_swap_stays_the_new_one(tmp_path):
     assert (out / "report.md").read_text() == "newest" and not (out / "a.png").exists()
 
 
-def test_votes_of_a_store_with_no_room_recorded_are_reported_under_unknown(state, tmp_path):
-    """``affecta run`` without ``--room`` records no room: its votes are the report's too."""
+def _report_with_rooms(state, tmp_path, room_sql: str):
+    """The report of a copy of ``state`` whose rows' room is ``room_sql`` (an SQL value, as
+    an older store or ``affecta run`` without ``--room`` left them); its --out."""
     import shutil
     import sqlite3
 
-    copy = tmp_path / "noroom"
+    copy = tmp_path / "copy"
     shutil.copytree(state, copy)
     with sqlite3.connect(store_path(copy)) as db:
-        db.execute("UPDATE interactions SET room = NULL")
-        db.execute("UPDATE measurements SET room = NULL")
+        for table in ("interactions", "measurements"):
+            db.execute(f"UPDATE {table} SET room = {room_sql}")
     db.close()
     out = tmp_path / "out"
     assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    return out
+
+
+def test_votes_of_a_store_with_no_room_recorded_are_reported_under_unknown(state, tmp_path):
+    """``affecta run`` without ``--room`` records no room: its votes are the report's too."""
+    out = _report_with_rooms(state, tmp_path, "NULL")
     s = json.loads((out / "summary.json").read_text())
     assert list(s["rooms"]) == ["unknown"]
     unknown = s["rooms"]["unknown"]
@@ -296,17 +303,7 @@ def test_votes_of_a_store_with_no_room_recorded_are_reported_under_unknown(state
 
 
 def test_a_room_named_unknown_and_rows_with_no_room_are_counted_together(state, tmp_path):
-    import shutil
-    import sqlite3
-
-    copy = tmp_path / "halves"
-    shutil.copytree(state, copy)
-    with sqlite3.connect(store_path(copy)) as db:
-        for table in ("interactions", "measurements"):
-            db.execute(f"UPDATE {table} SET room = CASE id % 2 WHEN 0 THEN 'unknown' END")
-    db.close()
-    out = tmp_path / "out"
-    assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    out = _report_with_rooms(state, tmp_path, "CASE id % 2 WHEN 0 THEN 'unknown' END")
     s = json.loads((out / "summary.json").read_text())
     assert s["rooms"]["unknown"]["votes"] == s["votes"]
     assert sum(s["rooms"]["unknown"]["votes_per_behavior"]) == 2 * s["votes"]
@@ -496,17 +493,7 @@ def test_the_report_names_the_behaviours_as_the_robots_table_does(state, tmp_pat
 
 def test_a_stored_room_label_with_a_bar_does_not_split_the_reports_tables(state, tmp_path):
     """Labels are checked now, but a store from before may hold one with a ``|``."""
-    import shutil
-    import sqlite3
-
-    copy = tmp_path / "bar"
-    shutil.copytree(state, copy)
-    with sqlite3.connect(store_path(copy)) as db:
-        db.execute("UPDATE interactions SET room = 'Room | B'")
-        db.execute("UPDATE measurements SET room = 'Room | B'")
-    db.close()
-    out = tmp_path / "out"
-    assert main(["report", "--state", str(copy), "--out", str(out)]) == 0
+    out = _report_with_rooms(state, tmp_path, "'Room | B'")
     lines = (out / "report.md").read_text().splitlines()
     rows = [r for r in lines if r.startswith("|") and "Room" in r]
     assert rows and all(r.startswith("| Room \\| B |") for r in rows)
