@@ -214,6 +214,34 @@ def run_sampler(
 # The tree author's kit: the whole app (the real tree, store and driver) on the simulated robot
 
 
+def services_for(robot: Any, config: Config | None = None, mode: str = "train") -> Any:
+    """The :class:`~behaviors.common.Services` to set up one behaviour on its own against an
+    opened simulated robot (:func:`simulated_robot`), without a store: ``memory`` is None, so
+    a behaviour that learns needs :func:`open_runtime` instead. ``config``: :func:`quick_config`."""
+    import numpy as np
+
+    from app.behavior_table import configured_behavior_table
+    from app.events import EventHub
+    from app.learning import make_strategy
+    from app.votes import VoteBox
+    from behaviors.common import Services
+
+    config = config if config is not None else quick_config()
+    return Services(
+        config=config,
+        mode=mode,
+        robot=robot,
+        clock=robot.clock,
+        memory=None,
+        strategy=make_strategy(config.learning),
+        votebox=VoteBox(),
+        hub=EventHub(),
+        table=configured_behavior_table(config),
+        attributes=(),
+        rng=np.random.default_rng(0),
+    )
+
+
 def quick_config(seed: int = 0, **sections: Any) -> Config:
     """A fully simulated, seeded config whose rounds are short, for tree-tick tests.
 

@@ -68,31 +68,15 @@ def test_movement_grows_with_intensity_and_everything_stops_at_the_end():
 
 
 def test_perform_behaviour_terminate_is_idempotent_and_stops_the_wheels():
-    import numpy as np
     import py_trees
 
-    from app.events import EventHub
-    from app.learning import make_strategy
-    from app.testing import quick_config
-    from app.votes import VoteBox
-    from behaviors.common import PAIR, Services
+    from app.testing import services_for
+    from behaviors.common import PAIR
     from behaviors.perform import PerformBehaviour
 
     robot = simulated_robot("6x5")
     try:
-        services = Services(
-            config=quick_config(),
-            mode="train",
-            robot=robot,
-            clock=robot.clock,
-            memory=None,
-            strategy=make_strategy(),
-            votebox=VoteBox(),
-            hub=EventHub(),
-            table=load_behavior_table(),
-            attributes=(),
-            rng=np.random.default_rng(0),
-        )
+        services = services_for(robot)
         py_trees.blackboard.Blackboard.set(PAIR, (3, 1))
         py_trees.blackboard.Blackboard.set("/affecta/done", set())
         node = PerformBehaviour("first")

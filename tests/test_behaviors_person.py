@@ -12,38 +12,17 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import py_trees
 from py_trees.common import Status
 
-from app.behavior_table import load_behavior_table
-from app.events import EventHub
 from app.hardware.camera import PersonView
 from app.hardware.person import HaarPersonDetector
 from app.hardware.robot import Robot
-from app.learning import make_strategy
-from app.testing import quick_config, simulated_robot
-from app.votes import VoteBox
-from behaviors.common import PERSON, FinishRound, Services, init_blackboard
+from app.testing import services_for, simulated_robot
+from behaviors.common import PERSON, FinishRound, init_blackboard
 from behaviors.person import WaitForPerson
 
 TICK_S = 0.1  # the app's [runtime] tick_s
-
-
-def _services(robot: Robot) -> Services:
-    return Services(
-        config=quick_config(),
-        mode="train",
-        robot=robot,
-        clock=robot.clock,
-        memory=None,
-        strategy=make_strategy(),
-        votebox=VoteBox(),
-        hub=EventHub(),
-        table=load_behavior_table(),
-        attributes=(),
-        rng=np.random.default_rng(0),
-    )
 
 
 def _settle(detector: HaarPersonDetector) -> None:
@@ -83,7 +62,7 @@ def test_a_face_seen_before_the_wait_began_is_not_someone_there_now() -> None:
         robot.person = detector  # the robot's detector, on the simulation's clock and camera
         init_blackboard()
         wait = WaitForPerson(timeout_s=60.0, look_interval_s=0.5)
-        wait.setup(services=_services(robot))
+        wait.setup(services=services_for(robot))
 
         _until_found(wait, robot, detector)
         first = py_trees.blackboard.Blackboard.get(PERSON)
@@ -118,7 +97,7 @@ def test_the_first_look_of_a_wait_is_not_taken_from_before_it() -> None:
         robot.person = detector
         init_blackboard()
         wait = WaitForPerson(timeout_s=60.0, look_interval_s=0.5)
-        wait.setup(services=_services(robot))
+        wait.setup(services=services_for(robot))
         ticks = _until_found(wait, robot, detector)
         # the first look started one and returned what the detector had; the second, half a
         # second later, returned that look's result
