@@ -152,8 +152,9 @@ _UPGRADES = {
     # before it had no such count: 0, as nothing recorded it.
     2: "ALTER TABLE interactions ADD COLUMN interrupted INTEGER NOT NULL DEFAULT 0 "
     "CHECK (interrupted >= 0);",
-    # 3: a run as a study's session: who and where it was for, when and why it ended. Runs
-    # from before have NULLs: not known, and no end recorded (a report says so).
+    # 3: a run as a study's session: who and where it was for, when and why it ended. The
+    # runs from before get no participant, room or end (not known), and END_NOT_RECORDED as
+    # their reason, so that they do not read as killed.
     3: "ALTER TABLE runs ADD COLUMN participant TEXT;\n"
     "ALTER TABLE runs ADD COLUMN room TEXT;\n"
     "ALTER TABLE runs ADD COLUMN ended_wall REAL;\n"
@@ -263,14 +264,14 @@ class Run:
     config: Mapping[str, Any]
     participant: str | None = None
     room: str | None = None
-    #: None when the run has not ended cleanly: killed, crashed, or still running (its
-    #: ``stop_reason`` is then None too; :data:`END_NOT_RECORDED` from before ends were kept).
+    #: None when no end is recorded: the run was killed, or is still running (its
+    #: ``stop_reason`` is then None too), or came before ends were (:data:`END_NOT_RECORDED`).
     ended_wall: float | None = None
     stop_reason: str | None = None
 
     @property
     def unended(self) -> bool:
-        """Whether the run has no clean end on record: killed, crashed or still running."""
+        """Whether the run has no end on record: killed, or still running."""
         return self.ended_wall is None and self.stop_reason is None
 
 
