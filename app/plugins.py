@@ -156,14 +156,11 @@ class Plugins:
         kept = set(accepted)
         for name in self.unclaimed_sections:
             if name not in kept:
-                raise ConfigError(config.source, f"attributes.{name}", self._unclaimed(name))
+                raise ConfigError(config.source, f"attributes.{name}", self.missing(name))
 
     def missing(self, name: str) -> str:
         """Why no attribute ``name`` is there to use: what is available, and the plugins
         with errors or disabled, one of which may be the one that provides it."""
-        return self._unclaimed(name)
-
-    def _unclaimed(self, name: str) -> str:
         available = ", ".join(sorted(self.attributes)) or "(none)"
         problem = f"no plugin provides an attribute {name!r}; available: {available}"
         broken = ", ".join(p.name for p in self.plugins if p.broken)
@@ -391,10 +388,11 @@ def load_plugins(
         # (each import names itself if interrupted)
         candidates += _entry_point_candidates(disabled)
     candidates += _code_candidates(extra)
-    unknown = disabled - {  # (what _is_disabled matches: the name, or an installed one's
-        _plain(n)  # distribution; not "built-in")
+    unknown = disabled - {  # (what _is_disabled matches: a built-in's name, an installed
+        _plain(n)  # one's name or distribution; code plugins are never disabled)
         for c in candidates
-        for n in ((c.name,) if c.source in (BUILTIN_SOURCE, CODE_SOURCE) else (c.name, c.source))
+        if c.source != CODE_SOURCE
+        for n in ((c.name,) if c.source == BUILTIN_SOURCE else (c.name, c.source))
     }
     if unknown:  # (a typo would set nothing aside, and the hang it was for come back)
         log.warning(
@@ -687,20 +685,27 @@ def _resolve(sampler: Any, plugin: str, config: Config, *, builtin: bool = False
     )
 
 
+def _suspects(infos: Iterable[PluginInfo]) -> str:
+    """The plugins with errors and those disabled, as a refusal names them (one of them may
+    provide the attribute asked for); empty when there are none."""
+    infos = list(infos)
+    broken = [p.name for p in infos if p.broken]
+    off = [p.name for p in infos if p.disabled]
+    return "; ".join(
+        [
+            *([f"plugins with errors: {', '.join(broken)}"] if broken else []),
+            *([f"disabled by ${DISABLE_PLUGINS_ENV}: {', '.join(off)}"] if off else []),
+        ]
+    )
+
+
 def _check_config(
     config: Config, attributes: dict[str, Attribute], infos: list[PluginInfo], *, keep: bool
 ) -> tuple[str, ...]:
     """ConfigError for a section naming an attribute no plugin provides; such sections are
     returned instead while some plugin has errors (they may be its) or with ``keep`` (the
     caller checks them against a stored map: :meth:`Plugins.check_sections`)."""
-    broken = [p.name for p in infos if p.broken]  # (one of these may be the section's)
-    off = [p.name for p in infos if p.disabled]
-    whose = "; ".join(
-        [
-            *([f"plugins with errors: {', '.join(broken)}"] if broken else []),
-            *([f"disabled by ${DISABLE_PLUGINS_ENV}: {', '.join(off)}"] if off else []),
-        ]
-    )
+    whose = _suspects(infos)  # (one of these may be the section's)
     unclaimed = []
     for name in config.attributes:
         if name in attributes:

@@ -647,7 +647,6 @@ __all__ = [
     "describe_exception",
     "exception_text",
     "from_circle",
-    "is_interrupt",
     "map_dimensions",
     "map_weights",
     "normalise",

@@ -43,18 +43,29 @@ WRONG_TOKEN_PAUSE_S = 300.0
 IPV6_CLIENT_PREFIX = 64
 
 
-def guesser_key(address: str) -> str:
-    """The name a client's wrong tokens are counted under: its IPv4 address (an IPv4 client of
-    a dual-stack socket, ``::ffff:a.b.c.d``, as ``a.b.c.d``), or its IPv6 /64."""
+def client_key(address: str) -> str:
+    """The address per-client limits count: an IPv4 client of a dual-stack ("::") socket, which
+    it writes as ``::ffff:a.b.c.d``, counts as ``a.b.c.d`` (and an IPv6 zone is dropped)."""
     try:
         ip = ipaddress.ip_address(address.split("%", 1)[0])
     except ValueError:
         return address
-    if isinstance(ip, ipaddress.IPv6Address):
-        if ip.ipv4_mapped is not None:
-            return str(ip.ipv4_mapped)
-        return str(ipaddress.IPv6Network((ip, IPV6_CLIENT_PREFIX), strict=False))
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        return str(ip.ipv4_mapped)
     return str(ip)
+
+
+def guesser_key(address: str) -> str:
+    """The name a client's wrong tokens are counted under: its :func:`client_key`, widened
+    to its /64 for IPv6 (one device may use any address of its network's prefix)."""
+    key = client_key(address)
+    try:
+        ip = ipaddress.ip_address(key)
+    except ValueError:
+        return key
+    if isinstance(ip, ipaddress.IPv6Address):
+        return str(ipaddress.IPv6Network((ip, IPV6_CLIENT_PREFIX), strict=False))
+    return key
 
 
 #: The header a client may carry the token in (or the ``token`` field of the vote's JSON).
@@ -141,12 +152,6 @@ class TokenGate:
     @property
     def required(self) -> bool:
         return self.token is not None
-
-    @property
-    def paused(self) -> bool:
-        """Whether token tries from the network are refused now."""
-        with self._lock:
-            return self._paused_until is not None and self._clock.now() < self._paused_until
 
     def check(self, client: str, offered: str | None, *, local: bool = False) -> None:
         """Raise :class:`HttpError` 401 (no token), 403 (wrong) or 429 (too many wrong).

@@ -29,7 +29,6 @@ import errno
 import http.server
 import importlib.resources
 import io
-import ipaddress
 import json
 import logging
 import re
@@ -64,6 +63,7 @@ from app.web.security import (
     HttpError,
     TokenGate,
     allowed_hosts,
+    client_key,
     new_pairing_token,
 )
 
@@ -163,18 +163,6 @@ def _load_static() -> dict[str, tuple[bytes, str]]:
 def _refusal_status(reason: str) -> int:
     """The HTTP status for a :class:`VoteRefused` reason: 404 unknown question, else 409."""
     return 404 if reason.startswith("unknown question") else 409
-
-
-def client_key(address: str) -> str:
-    """The address per-client limits count: an IPv4 client of a dual-stack ("::") socket, which
-    it writes as ``::ffff:a.b.c.d``, counts as ``a.b.c.d`` (and an IPv6 zone is dropped)."""
-    try:
-        ip = ipaddress.ip_address(address.split("%", 1)[0])
-    except ValueError:
-        return address
-    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-        return str(ip.ipv4_mapped)
-    return str(ip)
 
 
 def limit_unacknowledged(sock: socket.socket, seconds: float) -> bool:
