@@ -647,7 +647,7 @@ def check_trees(config: Config) -> Check:
 def check_plugins(config: Config) -> Check:
     """Every attribute plugin loads, and the config's ``[attributes.NAME]`` sections match."""
     from app.config import ConfigError
-    from app.plugins import DISABLE_PLUGINS_ENV, SETTINGS_MISSING, load_plugins
+    from app.plugins import DISABLE_PLUGINS_ENV, load_plugins
 
     name = "plugins"
     try:  # (a section no plugin claims is the stored map check's to judge: it may be fine)
@@ -658,7 +658,7 @@ def check_plugins(config: Config) -> Check:
     enabled = ", ".join(a.name for a in plugins.enabled) or "none"
     if broken:
         problems = "; ".join(f"{p.name} ({p.source}): {' / '.join(p.errors)}" for p in broken)
-        unset = any(SETTINGS_MISSING in e for p in broken for e in p.errors)
+        unset = any(p.unconfigured for p in broken)
         return Check(
             name,
             False,

@@ -101,6 +101,8 @@ class PluginInfo:
     loaded: bool = True
     #: True when :data:`DISABLE_PLUGINS_ENV` names it: not imported, and not a fault.
     disabled: bool = False
+    #: True when it refused to start for settings the config does not give (not set up yet).
+    unconfigured: bool = False
 
     @property
     def broken(self) -> bool:
@@ -466,6 +468,7 @@ def _register(
         return _refuse(c, f"cannot register: {describe_exception(exc)}")
 
     errors: list[str] = _hook_problems(pm, c)
+    unconfigured = False
     accepted: list[Attribute] = []
     for impl in pm.hook.affecta_attributes.get_hookimpls():
         if impl.plugin_name != c.name:
@@ -485,6 +488,7 @@ def _register(
             result = impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs})
         except SettingsError as exc:  # the user's settings, refused by the plugin: the config's
             errors.append(_settings_refused(c, exc, config))
+            unconfigured = True
             continue
         except BaseException as exc:  # (a hook's sys.exit(), a CancelledError: its error too)
             if is_interrupt(exc):
@@ -551,11 +555,8 @@ def _register(
         c.module,
         attributes=tuple(sorted(accepted, key=lambda a: a.name)),
         errors=tuple(errors),
+        unconfigured=unconfigured,
     )
-
-
-#: Said in a plugin's error when it refused to start without settings the config does not give.
-SETTINGS_MISSING = "has no settings for it"
 
 
 def _settings_refused(c: _Candidate, exc: SettingsError, config: Config) -> str:
@@ -576,7 +577,7 @@ def _settings_refused(c: _Candidate, exc: SettingsError, config: Config) -> str:
     if section is not None and section.settings:
         raise ConfigError(config.source, where, f"plugin {c.name}: {message}") from None
     return (
-        f"{where}: {message}; the config ({config.source}) {SETTINGS_MISSING}: add an "
+        f"{where}: {message}; the config ({config.source}) has no settings for it: add an "
         f"[{where}] table with what the plugin needs"
     )
 
