@@ -103,6 +103,7 @@ def _summarise(store: Store, run_id: int | None) -> dict[str, Any]:
     return {
         "extended_from": extended_from,
         "unended_runs": [r.id for r in runs if r.unended and r.id != run_id],
+        "error_runs": [r.id for r in runs if r.stop_reason == "error" and r.id != run_id],
         "missing": missing_in_store(by_run),
         "last_measuring_run": None
         if last is None
@@ -165,13 +166,16 @@ def format_summary(data: dict[str, Any], labels: dict[int, str] | None = None) -
     )
     if data.get("interrupted"):
         lines.append(_interrupted_line(data["interrupted"], data["interactions"], "store: "))
-    unended = data.get("unended_runs") or []
-    if unended:
-        which = ", ".join(str(r) for r in unended[:10]) + (" ..." if len(unended) > 10 else "")
-        lines.append(
-            f"store: {len(unended)} run(s) have no end recorded (killed, or still running): "
-            f"run {which}; what they recorded is kept"
-        )
+    for key, what in (
+        ("unended_runs", "have no end recorded (killed, or still running)"),
+        ("error_runs", "ended with an error (the robot stopped; its log says which)"),
+    ):
+        runs = data.get(key) or []
+        if runs:
+            which = ", ".join(str(r) for r in runs[:10]) + (" ..." if len(runs) > 10 else "")
+            lines.append(
+                f"store: {len(runs)} run(s) {what}: run {which}; what they recorded is kept"
+            )
     last = data.get("last_measuring_run") or {}
     for dim, count in (data.get("missing") or {}).items():
         in_last = last.get("missing", {}).get(dim, 0)

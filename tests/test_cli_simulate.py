@@ -167,3 +167,20 @@ def test_a_run_that_fails_before_its_loop_is_recorded_as_ended_by_an_error(tmp_p
     with Store.open(store_path(state), create=False, readonly=True) as store:
         (run,) = store.runs()
     assert run.stop_reason == "error" and run.ended_wall is not None
+
+
+def test_status_says_which_runs_ended_with_an_error(tmp_path, capsys):
+    """An error ends a run cleanly on record (the robot was stopped), but a study must be
+    told: status listed only the runs with no end."""
+    state = tmp_path / "state"
+    assert main(["simulate", "--state", str(state), "--minutes", "1", "--no-web", "--quiet",
+                 "--pace", "0"]) == 2  # fmt: skip
+    assert main(["simulate", "--state", str(state), "--minutes", "1", "--no-web",
+                 "--quiet"]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["status", "--state", str(state)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "store: 1 run(s) ended with an error (the robot stopped; its log says which): run 1" in out
+    )
+    assert "no end recorded" not in out
